@@ -1,0 +1,3 @@
+"""Physical constants shared by the controller's nominal model and the simulator (declared once)."""
+
+GRAVITY_MPS2 = 9.81  # the paper's g (Simulink's default); everything uses this one value

@@ -1,0 +1,34 @@
+"""Extreme learning machine basis mu(x) of eq 23: fixed random hidden layer, only W adapts.
+
+DESIGN.md 3: 20 sigmoid hidden units, input weights and biases U(-1, 1) from a seeded generator,
+inputs normalised by a per-input scale so that each lies roughly in [-1, 1].
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class ExtremeLearningMachine:
+    """mu(x) = sigmoid(U (x / scale) + b), U in R^{h x m}, b in R^h, fixed after construction."""
+
+    def __init__(self, n_inputs: int, n_hidden: int, input_scale, seed: int = 0):
+        if n_hidden < 1 or n_inputs < 1:
+            raise ValueError("the network needs at least one input and one hidden unit")
+        scale = np.asarray(input_scale, dtype=float)
+        if scale.shape != (n_inputs,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+            raise ValueError(f"input_scale must be {n_inputs} finite positive numbers")
+        rng = np.random.default_rng(seed)
+        self.n_inputs = n_inputs
+        self.n_hidden = n_hidden
+        weights = rng.uniform(-1.0, 1.0, size=(n_hidden, n_inputs))
+        self.bias = rng.uniform(-1.0, 1.0, size=n_hidden)
+        # fold the normalisation into the weights once: U (x / s) = (U / s) x
+        self.scaled_weights = weights / scale
+        self.input_weights = weights
+
+    def features(self, inputs) -> np.ndarray:
+        """mu(x) in (0, 1)^h for an input vector of length m."""
+        z = self.scaled_weights @ np.asarray(inputs, dtype=float)
+        z += self.bias
+        np.clip(z, -40.0, 40.0, out=z)
+        return 1.0 / (1.0 + np.exp(-z))

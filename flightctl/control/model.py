@@ -1,0 +1,97 @@
+"""The controller's nominal quadrotor model: eq 1-4 written as eq 16 for xi = [z, phi, theta, psi].
+
+    z_ddot     = -g + cos(phi) cos(theta) T / m                       (eq 1, third row)
+    phi_ddot   = theta_dot psi_dot (Iyy - Izz) / Ixx + tau_phi / Ixx   (eq 2)
+    theta_ddot = phi_dot psi_dot (Izz - Ixx) / Iyy + tau_theta / Iyy
+    psi_ddot   = theta_dot phi_dot (Ixx - Iyy) / Izz + tau_psi / Izz
+    [T, tau_phi, tau_theta, tau_psi] = A [T_1 .. T_4]                   (eq 4)
+
+so F(xi, xi_dot) is the gravity/gyroscopic column and B(xi) = diag(c_phi c_theta / m, 1/Ixx,
+1/Iyy, 1/Izz) A.  This is the controller's own belief about the vehicle (VEH_ and MOT_
+parameters); it may differ from the simulator's true plant, and the difference is part of what
+the network and the observer learn.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightctl.constants import GRAVITY_MPS2
+from flightctl.geometry import allocation_matrix, rotor_geometry
+
+
+@dataclass(frozen=True)
+class NominalVehicle:
+    mass: float = 0.58                          # kg
+    inertia: tuple[float, float, float] = (0.01, 0.01, 0.02)  # kg m^2
+    arm_length: float = 0.25                    # m
+    yaw_moment_coeff: float = 0.6059            # m (eq 4's k_m)
+    thrust_max: float = 4.0                     # N per rotor
+    frame: str = "plus"
+
+
+class AttitudeAltitudeModel:
+    """F, B, B^-1 and the actuator limits of the inner loop (u = rotor thrusts in N)."""
+
+    network_input_scale = (10.0, 0.5, 0.5, 0.5, 4.0, 4.0, 4.0, 4.0)  # z, phi, theta, psi, T_1..4
+
+    def __init__(self, vehicle: NominalVehicle):
+        self.vehicle = vehicle
+        self.mass = vehicle.mass
+        self.ixx, self.iyy, self.izz = vehicle.inertia
+        self.thrust_max = vehicle.thrust_max
+        self.geometry = rotor_geometry(vehicle.frame, vehicle.arm_length)
+        alloc = np.array(allocation_matrix(self.geometry, vehicle.yaw_moment_coeff))
+        self.allocation = tuple(tuple(row) for row in alloc.tolist())
+        self.allocation_inverse = tuple(tuple(row) for row in np.linalg.inv(alloc).tolist())
+        self._gyro = ((self.iyy - self.izz) / self.ixx, (self.izz - self.ixx) / self.iyy,
+                      (self.ixx - self.iyy) / self.izz)
+        scale = list(self.network_input_scale)
+        scale[4:] = [vehicle.thrust_max] * 4
+        self.network_input_scale = tuple(scale)
+
+    def trim_input(self) -> tuple[float, ...]:
+        return (self.mass * GRAVITY_MPS2 / 4.0,) * 4
+
+    def drift(self, xi, xi_dot) -> list[float]:
+        """F(xi, xi_dot): gravity on z, gyroscopic coupling on the angles (eq 1-2)."""
+        _, dphi, dtheta, dpsi = xi_dot
+        a1, a2, a3 = self._gyro
+        return [-GRAVITY_MPS2, dtheta * dpsi * a1, dphi * dpsi * a2, dtheta * dphi * a3]
+
+    def _vertical_gain(self, xi) -> float:
+        return math.cos(xi[1]) * math.cos(xi[2]) / self.mass
+
+    def apply_input(self, xi, thrusts) -> list[float]:
+        """B(xi) u."""
+        a = self.allocation
+        w = [a[r][0] * thrusts[0] + a[r][1] * thrusts[1] + a[r][2] * thrusts[2] + a[r][3] * thrusts[3]
+             for r in range(4)]
+        return [self._vertical_gain(xi) * w[0], w[1] / self.ixx, w[2] / self.iyy, w[3] / self.izz]
+
+    def solve_input(self, xi, v) -> list[float]:
+        """u = B(xi)^-1 v (eq 25's inverse), with cos(phi) cos(theta) kept away from zero."""
+        gain = self._vertical_gain(xi)
+        if gain < 0.05 / self.mass:
+            gain = 0.05 / self.mass
+        w = (v[0] / gain, v[1] * self.ixx, v[2] * self.iyy, v[3] * self.izz)
+        ai = self.allocation_inverse
+        return [ai[r][0] * w[0] + ai[r][1] * w[1] + ai[r][2] * w[2] + ai[r][3] * w[3] for r in range(4)]
+
+    def saturate(self, thrusts) -> tuple[list[float], bool]:
+        """Clip each rotor thrust to [0, T_max]; a non-finite request becomes 0 (never reaches a motor)."""
+        t_max = self.thrust_max
+        out = []
+        saturated = False
+        for t in thrusts:
+            if not (0.0 <= t <= t_max):  # also catches NaN
+                saturated = True
+                t = t_max if t > t_max else 0.0
+            out.append(t)
+        return out, saturated
+
+    def network_inputs(self, xi, u_prev) -> list[float]:
+        """ELM inputs (DESIGN.md 3): xi and the previous step's u, which breaks the loop u -> mu -> u."""
+        return [xi[0], xi[1], xi[2], xi[3], u_prev[0], u_prev[1], u_prev[2], u_prev[3]]

@@ -1,0 +1,191 @@
+"""Composite-learning neural controller with disturbance observer for any second-order system.
+
+    xi_ddot = F(xi, xi_dot) + B(xi) u + Delta(xi, u) + D(t)                          (eq 16)
+
+The class is generic in F, B and the dimension n: a *plant model* object supplies them (the
+quadrotor's attitude/altitude model here, the translational loop later).  Per control step, with
+e = xi - xi_des and e_D = xi_hat - xi:
+
+    s   = e_dot   + lam1 e   + lam2 int(e)                                            (eq 17)
+    s_D = e_D_dot + lam1 e_D + lam2 int(e_D)                                          (eq 21)
+    Delta_hat = W^T mu(xi, u_prev)                                                    (eq 23)
+    D_hat     = eta - k4 s_D                                                          (eq 29)
+    u = B^-1 [xi_ddot_des - lam1 e_dot - lam2 e - k1 s - F - Delta_hat - D_hat]       (eq 25)
+    xi_hat_ddot = F + B u + Delta_hat + D_hat - k1 s_D - lam1 e_D_dot - lam2 e_D      (eq 22)
+    W_dot   = Gamma [mu (k2 s - k3 s_D)^T - sigma_W W]                                (eq 26)
+    eta_dot = k2 s - k3 s_D - k4 k1 s_D                                               (eq 28)
+
+Eq 27 is printed without its dot; eq 28-29 differentiate to the corrected eq 27 (DESIGN.md 3).
+States integrate with explicit Euler at the control rate (stable for k1 dt <= about 1.2).
+Adaptation (W, eta) and the tracking integral freeze while the actuators saturate; the weight
+norm is bounded by projection.  All memory lives here and ``reset()`` clears it on purpose.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .elm import ExtremeLearningMachine
+
+
+@dataclass(frozen=True)
+class NdoGains:
+    """Gains of eq 17-29, one entry per channel (the paper's scalars are repeated)."""
+
+    lambda1: tuple[float, ...]
+    lambda2: tuple[float, ...]
+    k1: tuple[float, ...]
+    k2: tuple[float, ...]
+    k3: tuple[float, ...]
+    k4: tuple[float, ...]
+    gamma: float = 60.0
+    sigma_w: float = 0.001
+    weight_norm_max: float = 100.0
+    use_nn: bool = True          # Delta_hat (eq 23, 26)
+    use_do: bool = True          # D_hat (eq 28-29)
+    use_composite: bool = True   # the k3 s_D terms of eq 26 and 28
+    use_integral: bool = True    # the lam2 int(e) term of s (off: a PD-type law)
+    freeze_on_saturation: bool = True
+
+    def __post_init__(self) -> None:
+        n = len(self.lambda1)
+        for name in ("lambda1", "lambda2", "k1", "k2", "k3", "k4"):
+            values = getattr(self, name)
+            if len(values) != n:
+                raise ValueError(f"gain {name} has {len(values)} entries, expected {n}")
+            if not all(math.isfinite(v) and v >= 0.0 for v in values):
+                raise ValueError(f"gain {name} must be finite and >= 0: {values!r}")
+        for name in ("gamma", "sigma_w", "weight_norm_max"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"gain {name} must be finite and >= 0: {value!r}")
+
+
+@dataclass
+class NdoStatus:
+    """What one step computed (for logs, telemetry and plots); filled in place."""
+
+    error: list = field(default_factory=list)             # e
+    filtered_error: list = field(default_factory=list)    # s
+    observer_error: list = field(default_factory=list)    # e_D
+    filtered_observer_error: list = field(default_factory=list)  # s_D
+    nn_estimate: list = field(default_factory=list)       # Delta_hat
+    disturbance_estimate: list = field(default_factory=list)  # D_hat
+    weight_norm: float = 0.0
+    saturated: bool = False
+    frozen: bool = False
+
+
+class CompositeLearningNdo:
+    """The paper's controller for an n-dimensional second-order system.
+
+    ``model`` provides ``drift(xi, xi_dot) -> F``, ``apply_input(xi, u) -> B u``,
+    ``solve_input(xi, v) -> u`` (u = B^-1 v), ``saturate(u) -> (u_applied, saturated)`` and
+    ``network_inputs(xi, u_prev) -> list`` with ``network_input_scale``.
+    """
+
+    def __init__(self, model, gains: NdoGains, n_hidden: int = 20, seed: int = 0):
+        self.model = model
+        self.n = len(gains.lambda1)
+        inputs = len(model.network_input_scale)
+        self.network = ExtremeLearningMachine(inputs, n_hidden, model.network_input_scale, seed)
+        self.set_gains(gains)
+        self.status = NdoStatus()
+        self.reset()
+
+    def set_gains(self, gains: NdoGains) -> None:
+        """Take new gains; derived products are computed here once, not on every step."""
+        if len(gains.lambda1) != self.n:
+            raise ValueError(f"gains are for {len(gains.lambda1)} channels, controller has {self.n}")
+        self.gains = gains
+        g = gains
+        self._k4k1 = [a * b for a, b in zip(g.k4, g.k1)]
+        self._k3 = list(g.k3) if g.use_composite else [0.0] * self.n
+        self._lam2_int = list(g.lambda2) if g.use_integral else [0.0] * self.n
+
+    def reset(self, xi=None, xi_dot=None, u_prev=None) -> None:
+        """Clear all memory; the observer starts on the measured state (trim), W and eta at zero."""
+        n = self.n
+        self.xi_hat = list(xi) if xi is not None else [0.0] * n
+        self.xi_hat_dot = list(xi_dot) if xi_dot is not None else [0.0] * n
+        self.error_integral = [0.0] * n
+        self.observer_error_integral = [0.0] * n
+        self.weights = np.zeros((self.network.n_hidden, n))
+        self.eta = [0.0] * n
+        self.u_prev = list(u_prev) if u_prev is not None else list(self.model.trim_input())
+        self._initialised = xi is not None
+
+    def step(self, xi, xi_dot, xi_des, xi_dot_des, xi_ddot_des, dt: float) -> list[float]:
+        """One control step: returns the applied (saturated) input u; advances all states by dt."""
+        g = self.gains
+        model = self.model
+        n = self.n
+        if not self._initialised:
+            self.reset(xi, xi_dot, self.u_prev)
+        lam1, lam2, k1 = g.lambda1, g.lambda2, g.k1
+        e = [a - b for a, b in zip(xi, xi_des)]                         # eq 18
+        e_dot = [a - b for a, b in zip(xi_dot, xi_dot_des)]
+        s = [e_dot[i] + lam1[i] * e[i] + self._lam2_int[i] * self.error_integral[i]
+             for i in range(n)]                                         # eq 17
+        e_d = [a - b for a, b in zip(self.xi_hat, xi)]                   # eq 20
+        e_d_dot = [a - b for a, b in zip(self.xi_hat_dot, xi_dot)]
+        s_d = [e_d_dot[i] + lam1[i] * e_d[i] + lam2[i] * self.observer_error_integral[i]
+               for i in range(n)]                                       # eq 21
+
+        if g.use_nn:
+            mu = self.network.features(model.network_inputs(xi, self.u_prev))
+            delta_hat = (mu @ self.weights).tolist()                    # eq 23
+        else:
+            mu = None
+            delta_hat = [0.0] * n
+        d_hat = ([self.eta[i] - g.k4[i] * s_d[i] for i in range(n)]      # eq 29
+                 if g.use_do else [0.0] * n)
+
+        drift = model.drift(xi, xi_dot)
+        v = [xi_ddot_des[i] - lam1[i] * e_dot[i] - lam2[i] * e[i] - k1[i] * s[i]
+             - drift[i] - delta_hat[i] - d_hat[i] for i in range(n)]
+        u, saturated = model.saturate(model.solve_input(xi, v))          # eq 25
+
+        # second-order state observer, eq 22, driven by the input actually applied
+        b_u = model.apply_input(xi, u)
+        xi_hat_ddot = [drift[i] + b_u[i] + delta_hat[i] + d_hat[i] - k1[i] * s_d[i]
+                       - lam1[i] * e_d_dot[i] - lam2[i] * e_d[i] for i in range(n)]
+        for i in range(n):
+            self.xi_hat[i] += dt * self.xi_hat_dot[i]
+            self.xi_hat_dot[i] += dt * xi_hat_ddot[i]
+            self.observer_error_integral[i] += dt * e_d[i]
+
+        frozen = saturated and g.freeze_on_saturation
+        if not frozen:
+            for i in range(n):
+                self.error_integral[i] += dt * e[i]
+            k2 = g.k2
+            k3 = self._k3
+            if g.use_nn:
+                drive = [k2[i] * s[i] - k3[i] * s_d[i] for i in range(n)]
+                w = self.weights
+                w += (dt * g.gamma) * (np.outer(mu, drive) - g.sigma_w * w)     # eq 26
+                norm = math.sqrt(float(np.vdot(w, w)))
+                if norm > g.weight_norm_max:
+                    w *= g.weight_norm_max / norm
+            if g.use_do:
+                for i in range(n):
+                    self.eta[i] += dt * (k2[i] * s[i] - k3[i] * s_d[i] - self._k4k1[i] * s_d[i])  # eq 28
+        self.u_prev = u
+
+        st = self.status
+        st.error, st.filtered_error = e, s
+        st.observer_error, st.filtered_observer_error = e_d, s_d
+        st.nn_estimate, st.disturbance_estimate = delta_hat, d_hat
+        st.saturated, st.frozen = saturated, frozen
+        return u
+
+    def weight_norm(self) -> float:
+        return math.sqrt(float(np.vdot(self.weights, self.weights)))
+
+    def state_is_finite(self) -> bool:
+        return (all(math.isfinite(v) for v in self.xi_hat + self.xi_hat_dot + self.eta
+                    + self.error_integral + self.observer_error_integral)
+                and bool(np.all(np.isfinite(self.weights))))

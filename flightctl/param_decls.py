@@ -1,0 +1,76 @@
+"""flightctl's parameters, each declared once (name, type, default, range, unit, description).
+
+Files, the MAVLink parameter protocol and params/README.md all read these declarations.  The
+defaults are our best tuning; ``params/paper.params`` holds the paper's Table 1-2 values.
+"""
+from __future__ import annotations
+
+from flightctl.params import Param, ParamSet
+
+CHANNEL_NAMES = {"Z": "z", "PHI": "roll phi", "THE": "pitch theta", "PSI": "yaw psi"}
+
+
+def _real(name, default, lo, hi, unit, short, long="", reboot=False):
+    return Param(name, "REAL32", default, lo, hi, unit, short, long, reboot_required=reboot)
+
+
+def _int(name, default, lo, hi, unit, short, long="", reboot=False):
+    return Param(name, "INT32", default, lo, hi, unit, short, long, reboot_required=reboot)
+
+
+def _per_channel(prefix, defaults, lo, hi, unit, what, eq):
+    return [_real(f"{prefix}_{c}", d, lo, hi, unit, f"{what}, {CHANNEL_NAMES[c]} channel ({eq})")
+            for c, d in zip(CHANNEL_NAMES, defaults)]
+
+
+DECLARATIONS: tuple[Param, ...] = tuple([
+    # --- NDO: the composite-learning NN + disturbance-observer inner loop (Table 2) ---------
+    *_per_channel("NDO_LAM1", (2.5, 50.0, 50.0, 0.1), 0.0, 1000.0, "1/s",
+                  "Filtered-error gain lambda1", "eq 17, 21"),
+    *_per_channel("NDO_LAM2", (0.875, 10.0, 10.0, 0.0025), 0.0, 10000.0, "1/s^2",
+                  "Filtered-error integral gain lambda2", "eq 17, 21"),
+    *_per_channel("NDO_K1", (200.0, 200.0, 200.0, 200.0), 0.0, 2000.0, "1/s",
+                  "Sliding-surface and observer gain k1", "eq 22, 25"),
+    *_per_channel("NDO_K2", (50.0, 50.0, 50.0, 50.0), 0.0, 1000.0, "-",
+                  "Tracking-error learning gain k2", "eq 26, 28"),
+    *_per_channel("NDO_K3", (20.0, 20.0, 20.0, 20.0), 0.0, 1000.0, "-",
+                  "Composite (observer-error) learning gain k3", "eq 26, 28"),
+    *_per_channel("NDO_K4", (0.3, 0.6, 0.6, 0.3), 0.0, 100.0, "-",
+                  "Disturbance-observer gain k4", "eq 28-29"),
+    _real("NDO_GAMMA", 60.0, 0.0, 10000.0, "-", "Network learning rate Gamma (eq 26)"),
+    _real("NDO_SIGMA_W", 0.001, 0.0, 100.0, "-", "Sigma-modification leakage of the weights (eq 26)"),
+    _real("NDO_W_MAX", 100.0, 0.0, 1.0e6, "-", "Bound on the Frobenius norm of the network weights",
+          "Projection keeps |W| <= NDO_W_MAX; unbounded adaptation is how adaptive controllers fly away."),
+    _int("NDO_NN_EN", 1, 0, 1, "-", "Network estimate Delta_hat on (1) or off (0)"),
+    _int("NDO_DO_EN", 1, 0, 1, "-", "Disturbance observer D_hat on (1) or off (0)"),
+    _int("NDO_CL_EN", 1, 0, 1, "-", "Composite learning: the k3 s_D terms of eq 26, 28 on (1)"),
+    _int("NDO_INT_EN", 1, 0, 1, "-", "Integral term lambda2 int(e) in s on (1); 0 gives a PD law"),
+    _int("NDO_SAT_FRZ", 1, 0, 1, "-", "Freeze W, eta and the integral while a rotor saturates (1)"),
+    # --- NN: the extreme learning machine ------------------------------------------------
+    _int("NN_HIDDEN", 20, 1, 200, "-", "Hidden sigmoid units of the ELM (eq 23)", reboot=True),
+    _int("NN_SEED", 1, 0, 1000000, "-", "Seed of the ELM's fixed random input weights", reboot=True),
+    # --- GDN: guidance --------------------------------------------------------------------
+    _real("GDN_KP_XY", 4.0, 0.0, 100.0, "1/s^2", "Horizontal position gain of the guidance PD"),
+    _real("GDN_KD_XY", 4.0, 0.0, 100.0, "1/s", "Horizontal velocity gain of the guidance PD"),
+    _real("GDN_TILT_MAX", 0.6, 0.05, 1.2, "rad", "Largest commanded tilt (horizontal acceleration clamp)"),
+    _int("GDN_FF_EN", 1, 0, 1, "-", "Reference acceleration, jerk and snap fed forward (1)"),
+    # --- VEH: the controller's nominal vehicle model (Table 1) -----------------------------
+    _real("VEH_MASS", 0.58, 0.05, 20.0, "kg", "Nominal mass m"),
+    _real("VEH_IXX", 0.01, 1e-5, 10.0, "kg m^2", "Nominal roll inertia Ixx"),
+    _real("VEH_IYY", 0.01, 1e-5, 10.0, "kg m^2", "Nominal pitch inertia Iyy"),
+    _real("VEH_IZZ", 0.02, 1e-5, 10.0, "kg m^2", "Nominal yaw inertia Izz"),
+    _real("VEH_ARM", 0.25, 0.01, 5.0, "m", "Nominal arm length l (hub to centre)"),
+    _real("VEH_KM", 0.6059, 0.0, 5.0, "m", "Nominal yaw-moment coefficient k_m of eq 4",
+          "Table 1 calls it 'K_m thrust factor 0.6059 m'; real quadrotors have 0.01-0.03 m."),
+    # --- MOT: motor command model -----------------------------------------------------------
+    _real("MOT_T_MAX", 4.0, 0.1, 100.0, "N", "Thrust of one rotor at full command (T = T_max u^2)"),
+    _int("MOT_FRAME", 0, 0, 1, "-", "Rotor geometry and wire order: 0 plus (paper), 1 PX4 quad-X",
+         reboot=True),
+    # --- LOOP: rates ------------------------------------------------------------------------
+    _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",
+          reboot=True),
+])
+
+
+def default_params() -> ParamSet:
+    return ParamSet(DECLARATIONS)

@@ -1,0 +1,57 @@
+"""sim_bridge's parameters (the true vehicle, aerodynamics, wind, noise), each declared once.
+
+flightctl never sees these names: the controller has its own nominal model (VEH_, MOT_).
+"""
+from __future__ import annotations
+
+from flightctl.params import Param, ParamSet
+
+from .wind import WIND_MODELS
+
+
+def _real(name, default, lo, hi, unit, short, long="", reboot=False):
+    return Param(name, "REAL32", default, lo, hi, unit, short, long, reboot_required=reboot)
+
+
+def _int(name, default, lo, hi, unit, short, long="", reboot=False):
+    return Param(name, "INT32", default, lo, hi, unit, short, long, reboot_required=reboot)
+
+
+WIND_CODES = {name: i for i, name in enumerate(WIND_MODELS)}
+
+DECLARATIONS: tuple[Param, ...] = (
+    # true vehicle (Table 1, and DESIGN.md section 3 for what the paper omits)
+    _real("SIM_MASS", 0.58, 0.05, 20.0, "kg", "True mass"),
+    _real("SIM_IXX", 0.01, 1e-5, 10.0, "kg m^2", "True roll inertia"),
+    _real("SIM_IYY", 0.01, 1e-5, 10.0, "kg m^2", "True pitch inertia"),
+    _real("SIM_IZZ", 0.02, 1e-5, 10.0, "kg m^2", "True yaw inertia"),
+    _real("SIM_ARM", 0.25, 0.01, 5.0, "m", "True arm length l"),
+    _real("SIM_ROTOR_H", 0.0188, 0.0, 1.0, "m", "Rotor plane height above the CoG (d of eq 12)"),
+    _real("SIM_KM", 0.6059, 0.0, 5.0, "m", "True yaw-moment coefficient k_m (eq 4)"),
+    _real("SIM_T_MAX", 4.0, 0.1, 100.0, "N", "Thrust of one rotor at full command"),
+    _real("SIM_MOT_TAU", 0.0, 0.0, 1.0, "s", "First-order motor time constant (0: none, 0.03 realistic)"),
+    _int("SIM_FRAME", 0, 0, 1, "-", "Rotor geometry and wire order: 0 plus (paper), 1 PX4 quad-X", reboot=True),
+    # aerodynamics (eq 5-15)
+    _int("SIM_AERO_EN", 1, 0, 1, "-", "Aerodynamic disturbance model on (1) or off (0)"),
+    _real("SIM_DRAG_C", 0.036, 0.0, 1.0, "s/m", "Rotor drag coefficient c of eq 11"),
+    _real("SIM_ROTOR_R", 0.10, 0.01, 2.0, "m", "Rotor radius r of eq 13 (ground effect)"),
+    _real("SIM_GE_CLAMP", 0.0188, 0.0, 1.0, "m", "Ground-effect height clamp d of eq 13 (raised to r/2)"),
+    # wind
+    _int("SIM_WIND", WIND_CODES["paper"], 0, len(WIND_MODELS) - 1, "-",
+         "Wind model: " + ", ".join(f"{i} {n}" for i, n in enumerate(WIND_MODELS))),
+    # noise
+    _int("SIM_NOISE_EN", 0, 0, 1, "-", "Band-limited white process noise on the six accelerations"),
+    _real("SIM_NOISE_P", 4e-3, 0.0, 10.0, "(m/s^2)^2 s", "Noise power P (std sqrt(P/Ts))"),
+    _real("SIM_NOISE_TS", 0.01, 1e-4, 1.0, "s", "Noise sample time Ts"),
+    _real("SIM_SNS_POS_SD", 0.0, 0.0, 10.0, "m", "White measurement noise on position, per axis"),
+    _real("SIM_SNS_VEL_SD", 0.0, 0.0, 10.0, "m/s", "White measurement noise on velocity, per axis"),
+    _real("SIM_SNS_ATT_SD", 0.0, 0.0, 1.0, "rad", "White measurement noise on attitude, per axis"),
+    _real("SIM_SNS_RAT_SD", 0.0, 0.0, 10.0, "rad/s", "White measurement noise on body rates, per axis"),
+    _int("SIM_SEED", 0, 0, 1000000, "-", "Seed of every random process of the simulator"),
+    # rates
+    _real("SIM_RATE_HZ", 1000.0, 100.0, 10000.0, "Hz", "Physics rate (fixed-step RK4)", reboot=True),
+)
+
+
+def default_sim_params() -> ParamSet:
+    return ParamSet(DECLARATIONS)

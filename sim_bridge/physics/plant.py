@@ -1,0 +1,128 @@
+"""The true plant as a small stepper: motors, rigid body, disturbances, ground contact.
+
+``Plant.step(rotor_commands, wind_world, accel_noise, dt)`` advances one fixed physics step.  It
+owns no clock, no RNG and no I/O: wind and process noise are inputs (the caller samples them).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flightctl.constants import GRAVITY_MPS2
+from flightctl.rotations import Vec3, euler_rates_to_body_rates, euler_to_quat, mat_t_vec, \
+    quat_to_euler, quat_to_matrix
+
+from .aero import aerodynamic_disturbance
+from .rigid_body import ZERO6, rk4_step, state_derivative
+from .vehicle import VehicleParams
+
+
+@dataclass(slots=True)
+class Touchdown:
+    time: float          # s
+    vertical_speed: float  # m/s, positive down, at contact
+    horizontal_speed: float  # m/s
+
+
+def trim_state(position: Vec3, velocity: Vec3, euler: Vec3, euler_rates: Vec3 = (0.0, 0.0, 0.0)) -> list[float]:
+    """A 13-float state at the given position, velocity, ZYX attitude and Euler-angle rates."""
+    q = euler_to_quat(*euler)
+    rates = euler_rates_to_body_rates(euler[0], euler[1], euler_rates)
+    return [*position, *velocity, *q, *rates]
+
+
+class Plant:
+    """The simulated quadrotor.  Rotor commands are normalised, u in [0, 1], T_i = T_max u_i^2."""
+
+    def __init__(self, vehicle: VehicleParams, state=None, aero_on: bool = True):
+        self.vehicle = vehicle
+        self.aero_on = aero_on
+        self.state = list(state) if state is not None else trim_state((0.0, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3)
+        self.time = 0.0
+        hover = math.sqrt(vehicle.mass * GRAVITY_MPS2 / 4.0 / vehicle.thrust_max)
+        self.rotor_speed = [hover] * 4  # normalised rotor speeds after the motor lag
+        self.on_ground = self.state[2] <= 0.0
+        self.touchdown: Touchdown | None = None
+        self.saturated_steps = 0
+        self.steps = 0
+
+    # --- inputs -> thrusts -----------------------------------------------------------------
+    def thrusts(self) -> tuple[float, float, float, float]:
+        t_max = self.vehicle.thrust_max
+        return tuple(t_max * u * u for u in self.rotor_speed)
+
+    def _advance_motors(self, rotor_commands, dt: float) -> None:
+        tau = self.vehicle.motor_time_constant
+        saturated = False
+        commands = []
+        for u in rotor_commands:
+            if not math.isfinite(u):  # never let a NaN reach the physics
+                u = 0.0
+            if u <= 0.0 or u >= 1.0:
+                saturated = saturated or u < 0.0 or u > 1.0
+                u = 0.0 if u <= 0.0 else 1.0
+            commands.append(u)
+        if saturated:
+            self.saturated_steps += 1
+        if tau <= 0.0:
+            self.rotor_speed = commands
+        else:  # exact first-order lag over the step, then held
+            a = 1.0 - math.exp(-dt / tau)
+            self.rotor_speed = [w + a * (c - w) for w, c in zip(self.rotor_speed, commands)]
+
+    # --- stepping ---------------------------------------------------------------------------
+    def step(self, rotor_commands, wind_world: Vec3 = (0.0, 0.0, 0.0), accel_noise=ZERO6,
+             dt: float = 0.001) -> list[float]:
+        """Advance one physics step of ``dt`` seconds; returns the new state list."""
+        self._advance_motors(rotor_commands, dt)
+        thrusts = self.thrusts()
+        state = self.state
+        if self.on_ground:
+            deriv = state_derivative(state, thrusts, wind_world, self.vehicle, ZERO6, self.aero_on)
+            if deriv[5] <= 0.0:  # thrust cannot lift it: resting on the ground is a steady state
+                self.time += dt
+                self.steps += 1
+                return state
+            self.on_ground = False
+        new = rk4_step(state, thrusts, wind_world, self.vehicle, dt, accel_noise, self.aero_on)
+        if new[2] < 0.0:  # ground contact: the vehicle cannot sink below z = 0
+            if self.touchdown is None:
+                self.touchdown = Touchdown(self.time + dt, -new[5], math.hypot(new[3], new[4]))
+            _, _, psi = quat_to_euler(new[6:10])
+            new = trim_state((new[0], new[1], 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, psi))
+            self.on_ground = True
+        self.state = new
+        self.time += dt
+        self.steps += 1
+        return new
+
+    # --- what sensors and scoring read ------------------------------------------------------
+    @property
+    def position(self) -> Vec3:
+        return tuple(self.state[0:3])
+
+    @property
+    def velocity(self) -> Vec3:
+        return tuple(self.state[3:6])
+
+    @property
+    def quaternion(self):
+        return tuple(self.state[6:10])
+
+    @property
+    def rates(self) -> Vec3:
+        return tuple(self.state[10:13])
+
+    def specific_force_body(self, wind_world: Vec3 = (0.0, 0.0, 0.0)) -> Vec3:
+        """What an accelerometer reads, body FLU (m/s^2): (a - g) rotated into the body."""
+        if self.on_ground:
+            return mat_t_vec(quat_to_matrix(self.quaternion), (0.0, 0.0, GRAVITY_MPS2))
+        d = state_derivative(self.state, self.thrusts(), wind_world, self.vehicle, ZERO6, self.aero_on)
+        return mat_t_vec(quat_to_matrix(self.quaternion), (d[3], d[4], d[5] + GRAVITY_MPS2))
+
+    def disturbance(self, wind_world: Vec3 = (0.0, 0.0, 0.0)) -> tuple[Vec3, Vec3]:
+        """The true lumped f_D, tau_D (body FLU) at the current state, for plots and tests."""
+        if not self.aero_on:
+            return (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        return aerodynamic_disturbance(self.vehicle, quat_to_matrix(self.quaternion), self.velocity,
+                                       self.rates, wind_world, self.thrusts(), self.state[2])

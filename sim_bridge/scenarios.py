@@ -1,0 +1,38 @@
+"""The named test conditions of the paper and of DESIGN.md section 3, defined once.
+
+A condition is a change to the simulator's parameters (wind, noise, seed) and, for ``mismatch``,
+to the controller's nominal model.  Used by the reproduction, the tests and the campaigns.
+"""
+from __future__ import annotations
+
+from .param_decls import WIND_CODES
+
+# name -> (sim parameter changes, controller nominal-model factors, noisy)
+CONDITIONS = {
+    "ideal": ({"SIM_WIND": WIND_CODES["none"]}, {}, False),
+    "wind": ({"SIM_WIND": WIND_CODES["paper"]}, {}, False),
+    "wind_noise": ({"SIM_WIND": WIND_CODES["paper"], "SIM_NOISE_EN": 1}, {}, True),
+    "mismatch": ({"SIM_WIND": WIND_CODES["paper"]},
+                 {"VEH_MASS": 1.3, "VEH_IXX": 0.7, "VEH_IYY": 0.7, "VEH_IZZ": 0.7}, False),
+    "strong_wind": ({"SIM_WIND": WIND_CODES["strong"]}, {}, False),
+    "harder_wind": ({"SIM_WIND": WIND_CODES["harder"]}, {}, False),
+}
+PAPER_TABLE3 = {"ideal": 0.04852, "wind": 0.05168, "wind_noise": 0.05476}  # position RMSE, m
+
+
+def apply_condition(name: str, controller_params: dict, sim_params: dict, seed: int = 0):
+    """Return (controller_params, sim_params) for condition ``name`` with the given noise seed."""
+    if name not in CONDITIONS:
+        raise ValueError(f"unknown condition {name!r}; allowed: {', '.join(CONDITIONS)}")
+    sim_changes, nominal_factors, _ = CONDITIONS[name]
+    ctrl = dict(controller_params)
+    sim = dict(sim_params)
+    sim.update(sim_changes)
+    sim["SIM_SEED"] = int(seed)
+    for key, factor in nominal_factors.items():  # mass +30 %, inertia -30 % (DESIGN.md 3)
+        ctrl[key] = ctrl[key] * factor
+    return ctrl, sim
+
+
+def is_noisy(name: str) -> bool:
+    return CONDITIONS[name][2]

@@ -1,0 +1,83 @@
+"""The simulator core: the true plant with its wind, process noise and sensor noise, built from
+sim_bridge's parameters.  No I/O and no clock: the MAVLink endpoint and the in-process runner both
+drive it with ``step()`` and read it with ``measure()``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightctl.constants import GRAVITY_MPS2
+from flightctl.control.guidance import attitude_from_acceleration, attitude_reference_derivatives
+from flightctl.geometry import FRAMES
+
+from .noise import BandLimitedWhiteNoise, SensorNoise
+from .physics.plant import Plant, trim_state
+from .physics.rigid_body import ZERO6
+from .physics.vehicle import VehicleParams
+from .wind import WIND_MODELS, make_wind
+
+
+def vehicle_from_params(p) -> VehicleParams:
+    return VehicleParams(
+        mass=float(p["SIM_MASS"]), arm_length=float(p["SIM_ARM"]),
+        rotor_height=float(p["SIM_ROTOR_H"]),
+        inertia=(float(p["SIM_IXX"]), float(p["SIM_IYY"]), float(p["SIM_IZZ"])),
+        yaw_moment_coeff=float(p["SIM_KM"]), rotor_drag_coeff=float(p["SIM_DRAG_C"]),
+        rotor_radius=float(p["SIM_ROTOR_R"]), thrust_max=float(p["SIM_T_MAX"]),
+        motor_time_constant=float(p["SIM_MOT_TAU"]), ground_clamp_height=float(p["SIM_GE_CLAMP"]),
+        frame=FRAMES[int(p["SIM_FRAME"])])
+
+
+def trim_on_reference(reference) -> list[float]:
+    """DESIGN.md 3: start in trim on the reference: its position and velocity, and the attitude
+    (and attitude rates) the guidance commands for its acceleration with zero tracking error."""
+    a = reference.acceleration
+    thrust_per_mass = math.sqrt(a[0] ** 2 + a[1] ** 2 + (a[2] + GRAVITY_MPS2) ** 2)
+    phi, theta = attitude_from_acceleration(a[0], a[1], thrust_per_mass, reference.yaw)
+    dphi, dtheta, _, _ = attitude_reference_derivatives(phi, theta, reference.jerk, reference.snap,
+                                                        thrust_per_mass)
+    return trim_state(reference.position, reference.velocity, (phi, theta, reference.yaw),
+                      (dphi, dtheta, reference.yaw_rate))
+
+
+class Simulation:
+    """Plant + wind + noise at the physics rate ``SIM_RATE_HZ``; seeded by ``SIM_SEED``."""
+
+    def __init__(self, sim_params, initial_state=None, wind_options=None):
+        p = dict(sim_params)
+        self.params = p
+        self.vehicle = vehicle_from_params(p)
+        self.dt = 1.0 / float(p["SIM_RATE_HZ"])
+        seed = int(p["SIM_SEED"])
+        wind_seed, process_seed, sensor_seed = np.random.SeedSequence(seed).generate_state(3)
+        self.wind_name = WIND_MODELS[int(p["SIM_WIND"])]
+        self.wind = make_wind(self.wind_name, seed=int(wind_seed), **(wind_options or {}))
+        self.process_noise = (BandLimitedWhiteNoise(float(p["SIM_NOISE_P"]), float(p["SIM_NOISE_TS"]),
+                                                    6, int(process_seed))
+                              if int(p["SIM_NOISE_EN"]) else None)
+        stds = [float(p[k]) for k in ("SIM_SNS_POS_SD", "SIM_SNS_VEL_SD", "SIM_SNS_ATT_SD", "SIM_SNS_RAT_SD")]
+        self.sensor_noise = SensorNoise(*stds, seed=int(sensor_seed)) if any(stds) else None
+        self.plant = Plant(self.vehicle, initial_state, aero_on=bool(int(p["SIM_AERO_EN"])))
+        self.wind_now = self.wind.velocity(0.0, self.plant.position)
+
+    @property
+    def time(self) -> float:
+        return self.plant.time
+
+    def step(self, rotor_commands) -> None:
+        """One physics step with the rotor commands (normalised, [0, 1]) held over it."""
+        t = self.plant.time
+        wind = self.wind.velocity(t, self.plant.position)  # held over the step, like the commands
+        noise = self.process_noise.value(t) if self.process_noise is not None else ZERO6
+        self.wind_now = wind
+        self.plant.step(rotor_commands, wind, noise, self.dt)
+
+    def measure(self):
+        """What the vehicle's sensors report: (position, velocity, quaternion, rates), NWU/FLU."""
+        plant = self.plant
+        position, velocity, q, rates = plant.position, plant.velocity, plant.quaternion, plant.rates
+        if self.sensor_noise is not None:
+            position, velocity, q, rates = self.sensor_noise.apply(position, velocity, q, rates)
+        return position, velocity, q, rates

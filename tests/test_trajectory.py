@@ -1,0 +1,336 @@
+"""Reference trajectories: the paper's mission (eq 34-35), minimum-snap waypoints, file loaders."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from numpy.polynomial import Polynomial
+
+from flightctl.trajectory import (TRAJECTORIES, EARTH_RADIUS_M, Hover, PaperTrajectory,
+                                  Reference, Step, Waypoints, load_qgc_plan, load_waypoint_csv,
+                                  make_trajectory)
+
+DERIVATIVE_CHAIN = ("position", "velocity", "acceleration", "jerk", "snap")
+
+
+def assert_derivatives_match_finite_differences(trajectory, times, h=1e-4, rtol=1e-6, atol=1e-6):
+    """Each analytic derivative equals the central difference of the quantity below it."""
+    for t in times:
+        before, at, after = trajectory.sample(t - h), trajectory.sample(t), trajectory.sample(t + h)
+        for lower, upper in zip(DERIVATIVE_CHAIN, DERIVATIVE_CHAIN[1:]):
+            numeric = (np.array(getattr(after, lower)) - np.array(getattr(before, lower))) / (2 * h)
+            np.testing.assert_allclose(getattr(at, upper), numeric, rtol=rtol, atol=atol,
+                                       err_msg=f"{upper} vs d/dt {lower} at t = {t}")
+        # yaw is returned wrapped: difference it on the circle
+        yaw_rate = math.remainder(after.yaw - before.yaw, math.tau) / (2 * h)
+        assert at.yaw_rate == pytest.approx(yaw_rate, rel=rtol, abs=atol)
+        yaw_acceleration = (after.yaw_rate - before.yaw_rate) / (2 * h)
+        assert at.yaw_acceleration == pytest.approx(yaw_acceleration, rel=rtol, abs=atol)
+
+
+# --- the paper's mission ----------------------------------------------------------------------
+
+def test_paper_trajectory_hand_worked_values():
+    paper = PaperTrajectory()
+    start = paper.initial()
+    assert start == paper.sample(0.0)
+    assert start.position == pytest.approx((math.sqrt(2.0), 0.0, 8.0), abs=1e-12)
+    w = math.pi / 5.0
+    assert start.velocity == pytest.approx((w * math.sqrt(2.0) / 2.0, -w, 0.0), abs=1e-12)
+    # t = 2.5: phases 3 pi/4 and 3 pi/2; t = 5: 5 pi/4 and 2 pi
+    assert paper.sample(2.5).position[:2] == pytest.approx((math.sqrt(2.0), -1.0), abs=1e-12)
+    assert paper.sample(5.0).position[:2] == pytest.approx((0.0, 0.0), abs=1e-12)
+    assert paper.sample(2.5).acceleration[:2] == pytest.approx((-w * w * math.sqrt(2.0) / 2.0, w * w))
+    # height: 8 m until 10 s, then 0.2 m/s down, touchdown at the 50 s end
+    assert paper.duration == 50.0
+    for t in (0.0, 5.0, 10.0):
+        assert paper.sample(t).position[2] == 8.0 and paper.sample(t).velocity[2] == 0.0
+    assert paper.sample(10.25).position[2] == pytest.approx(7.95)
+    assert paper.sample(30.0).position[2] == pytest.approx(4.0)
+    assert paper.sample(30.0).velocity[2] == pytest.approx(-0.2)
+    assert paper.sample(50.0).position[2] == pytest.approx(0.0, abs=1e-12)
+    assert paper.sample(60.0).position[2] == 0.0 and paper.sample(60.0).velocity[2] == 0.0
+    assert all(paper.sample(t).yaw == 0.0 for t in (0.0, 17.0))
+
+
+def test_paper_trajectory_derivatives_are_consistent():
+    paper = PaperTrajectory()
+    assert_derivatives_match_finite_differences(paper, (0.3, 3.7, 9.1, 12.1, 27.4, 44.9))
+    assert abs(paper.sample(0.3).snap[0]) > 0.1  # not trivially zero (amplitude (pi/5)^4)
+
+
+def test_paper_trajectory_rejects_bad_options():
+    with pytest.raises(ValueError):
+        PaperTrajectory(descent_rate=-0.2)
+    with pytest.raises(ValueError):
+        PaperTrajectory(z0=float("nan"))
+
+
+def test_hover_and_step():
+    hover = Hover(position=(1.0, 2.0, 3.0), duration=4.0, yaw=0.5)
+    assert hover.duration == 4.0 and hover.sample(2.0).position == (1.0, 2.0, 3.0)
+    assert hover.sample(2.0).yaw == 0.5 and hover.sample(2.0).velocity == (0.0, 0.0, 0.0)
+    step = Step(start=(0, 0, 1), end=(2, 0, 1), step_time=1.5, duration=5.0)
+    assert step.initial().position == (0.0, 0.0, 1.0)
+    assert step.sample(1.49).position == (0.0, 0.0, 1.0)
+    assert step.sample(1.5).position == (2.0, 0.0, 1.0)
+    assert step.sample(1.5).acceleration == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError):
+        Hover(position=(0.0, 1.0))
+
+
+# --- minimum-snap waypoints -------------------------------------------------------------------
+
+TIMES = (0.0, 2.0, 5.0, 6.0, 9.0)
+POSITIONS = ((0.0, 0.0, 0.0), (1.0, 2.0, 3.0), (4.0, 0.0, 1.0), (4.0, 4.0, 4.0), (0.0, 1.0, 2.0))
+YAWS = (0.0, 1.0, -0.5, 0.3, 0.0)
+
+
+@pytest.fixture(scope="module")
+def path():
+    return Waypoints(TIMES, POSITIONS, YAWS)
+
+
+def test_waypoints_pass_through_each_waypoint_at_its_time(path):
+    assert path.duration == TIMES[-1]
+    for t, position, yaw in zip(TIMES, POSITIONS, YAWS):
+        assert path.sample(t).position == pytest.approx(position, abs=1e-9)
+        assert path.sample(t).yaw == pytest.approx(yaw, abs=1e-9)
+
+
+def test_waypoints_start_and_end_at_rest(path):
+    for t in (TIMES[0], TIMES[-1]):
+        reference = path.sample(t)
+        for name in ("velocity", "acceleration", "jerk"):
+            assert getattr(reference, name) == pytest.approx((0, 0, 0), abs=1e-9), (t, name)
+        assert reference.yaw_rate == pytest.approx(0.0, abs=1e-9)
+    assert path.sample(-1.0) == Reference(POSITIONS[0], (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+    assert path.sample(100.0).position == POSITIONS[-1]
+    assert path.sample(100.0).snap == (0.0, 0.0, 0.0)
+
+
+def test_waypoints_continuous_up_to_snap_at_interior_waypoints(path):
+    eps = 1e-9
+    for t in TIMES[1:-1]:
+        left, right = path.sample(t - eps), path.sample(t + eps)
+        for name in DERIVATIVE_CHAIN:
+            assert getattr(left, name) == pytest.approx(getattr(right, name), abs=1e-6), (t, name)
+        assert left.yaw_acceleration == pytest.approx(right.yaw_acceleration, abs=1e-6)
+    # not trivially so: the path really moves and accelerates at the interior waypoints
+    assert max(abs(v) for v in path.sample(TIMES[1]).snap) > 1.0
+
+
+def test_minimum_snap_optimum_has_its_natural_continuity(path):
+    """At the optimum, the 5th and 6th derivatives are continuous too (Euler-Lagrange
+    conditions), which the constraints (continuity to the 4th) do not impose."""
+    for i in range(len(TIMES) - 2):
+        duration = TIMES[i + 1] - TIMES[i]
+        for axis in range(4):
+            left = Polynomial(path.polynomials[i][axis])
+            right = Polynomial(path.polynomials[i + 1][axis])
+            for order in (5, 6):
+                assert left.deriv(order)(duration) == pytest.approx(right.deriv(order)(0.0),
+                                                                    rel=1e-6, abs=1e-6)
+    # the 7th is not continuous: the check above does tell polynomials apart
+    assert Polynomial(path.polynomials[0][0]).deriv(7)(0.0) != pytest.approx(
+        Polynomial(path.polynomials[1][0]).deriv(7)(0.0), rel=1e-3)
+
+
+def test_waypoints_derivatives_match_finite_differences(path):
+    assert_derivatives_match_finite_differences(path, (0.4, 1.3, 3.1, 4.6, 5.5, 7.2, 8.8),
+                                                h=1e-5, rtol=1e-6, atol=1e-4)
+
+
+def test_single_segment_is_the_rest_to_rest_septic():
+    """One leg from rest to rest: p(s) = 35 s^4 - 84 s^5 + 70 s^6 - 20 s^7, s = t / T."""
+    leg = Waypoints((0.0, 4.0), ((0.0, 0.0, 0.0), (2.0, -1.0, 3.0)))
+    for s in (0.1, 0.25, 0.5, 0.8):
+        fraction = 35 * s**4 - 84 * s**5 + 70 * s**6 - 20 * s**7
+        assert leg.sample(4.0 * s).position == pytest.approx((2 * fraction, -fraction, 3 * fraction))
+
+
+def test_yaw_takes_the_short_way_and_stays_wrapped():
+    turn = Waypoints((0.0, 2.0), ((0, 0, 1), (0, 0, 1)), yaws=(3.0, -3.0))
+    middle = turn.sample(1.0)  # through pi, not through 0
+    assert abs(middle.yaw) == pytest.approx(math.pi, abs=1e-9)
+    assert middle.yaw_rate > 0.0
+    assert all(-math.pi <= turn.sample(t).yaw <= math.pi for t in np.linspace(0, 2, 41))
+
+
+def hermite_nonic(duration, start_derivatives, end_derivatives):
+    """The degree-9 polynomial with given derivatives 0..4 at tau = 0 and tau = duration."""
+    rows, values = [], []
+    for tau, derivatives in ((0.0, start_derivatives), (duration, end_derivatives)):
+        for order, value in enumerate(derivatives):
+            rows.append([math.perm(j, order) * tau ** (j - order) if j >= order else 0.0
+                         for j in range(10)])
+            values.append(value)
+    return Polynomial(np.linalg.solve(np.array(rows), np.array(values)))
+
+
+def integrated_squared_snap(polynomial, duration):
+    snap_squared = (polynomial.deriv(4) ** 2).integ()
+    return snap_squared(duration) - snap_squared(0.0)
+
+
+def hermite_snap_cost(knot_derivatives):
+    """knot_derivatives[k][axis] = (position, velocity, acceleration, jerk, snap) at TIMES[k]."""
+    cost = 0.0
+    for i in range(len(TIMES) - 1):
+        duration = TIMES[i + 1] - TIMES[i]
+        for axis in range(3):
+            polynomial = hermite_nonic(duration, knot_derivatives[i][axis],
+                                       knot_derivatives[i + 1][axis])
+            cost += integrated_squared_snap(polynomial, duration)
+    return cost
+
+
+def test_minimum_snap_beats_other_feasible_interpolants(path):
+    """Other C^4 paths through the same waypoints, at rest at the ends, have more snap."""
+    optimum = sum(integrated_squared_snap(Polynomial(path.polynomials[i][axis]),
+                                          TIMES[i + 1] - TIMES[i])
+                  for i in range(len(TIMES) - 1) for axis in range(3))
+    exact = [[[getattr(path.sample(t), name)[axis] for name in DERIVATIVE_CHAIN]
+              for axis in range(3)] for t in TIMES]
+    # degree-9 Hermite pieces with the optimum's own knot derivatives reproduce it exactly
+    assert hermite_snap_cost(exact) == pytest.approx(optimum, rel=1e-8)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        perturbed = [[list(d) for d in knot] for knot in exact]
+        for k in range(len(TIMES)):
+            for axis in range(3):
+                free = range(1, 5) if 0 < k < len(TIMES) - 1 else (4,)  # ends: only snap is free
+                for order in free:
+                    perturbed[k][axis][order] += 0.3 * rng.standard_normal()
+        assert hermite_snap_cost(perturbed) > optimum * 1.001
+    # a plain heuristic: central-difference velocities, zero higher derivatives at the knots
+    heuristic = []
+    for k, (t, position) in enumerate(zip(TIMES, POSITIONS)):
+        if 0 < k < len(TIMES) - 1:
+            velocity = [(POSITIONS[k + 1][a] - POSITIONS[k - 1][a]) / (TIMES[k + 1] - TIMES[k - 1])
+                        for a in range(3)]
+        else:
+            velocity = [0.0, 0.0, 0.0]
+        heuristic.append([[position[a], velocity[a], 0.0, 0.0, 0.0] for a in range(3)])
+    assert hermite_snap_cost(heuristic) > optimum * 1.01
+
+
+@pytest.mark.parametrize("times, positions, yaws, message", [
+    ((0.0,), ((0, 0, 0),), None, "at least 2"),
+    ((0.0, 1.0), ((0, 0, 0),), None, "one position per time"),
+    ((0.0, 1.0, 1.0), ((0, 0, 0),) * 3, None, "strictly increasing"),
+    ((0.0, 2.0, 1.0), ((0, 0, 0),) * 3, None, "strictly increasing"),
+    ((0.0, 1.0), ((0, 0, 0), (0, float("inf"), 0)), None, "finite"),
+    ((0.0, float("nan")), ((0, 0, 0),) * 2, None, "finite"),
+    ((0.0, 1.0), ((0, 0), (0, 0)), None, "3 components"),
+    ((0.0, 1.0), ((0, 0, 0),) * 2, (0.0,), "one yaw per time"),
+])
+def test_waypoints_reject_bad_input(times, positions, yaws, message):
+    with pytest.raises(ValueError, match=message):
+        Waypoints(times, positions, yaws)
+
+
+# --- loaders ----------------------------------------------------------------------------------
+
+def test_csv_loader_reads_waypoints_and_yaw(tmp_path):
+    file = tmp_path / "square.csv"
+    file.write_text("# a square at 2 m\nt, x, y, z, yaw\n0,0,0,2,0\n3,2,0,2,0.5\n\n6,2,2,2,1.0\n")
+    path = load_waypoint_csv(file)
+    assert path.duration == 6.0
+    assert path.sample(3.0).position == pytest.approx((2.0, 0.0, 2.0), abs=1e-9)
+    assert path.sample(3.0).yaw == pytest.approx(0.5, abs=1e-9)
+    plain = tmp_path / "plain.csv"
+    plain.write_text("t,x,y,z\n0,0,0,1\n2,1,1,1\n")
+    assert load_waypoint_csv(plain).sample(1.0).yaw == 0.0
+
+
+@pytest.mark.parametrize("text, where", [
+    ("t,x,y,z\n0,0,0,1\n1,0,zero,1\n", ":3:"),
+    ("t,x,y,z\n0,0,0,1\n\n1,0,0\n", ":4:"),
+    ("t,x,y,z\n0,0,0,1\n2,0,0,1\n1,0,0,1\n", ":4:"),
+    ("t,x,y,z\n0,0,0,1\n1,0,nan,1\n", ":3:"),
+    ("time,north,west,up\n0,0,0,1\n", ":1:"),
+    ("# nothing\n", "empty"),
+    ("t,x,y,z\n0,0,0,1\n", "at least 2"),
+])
+def test_csv_loader_errors_name_file_and_line(tmp_path, text, where):
+    file = tmp_path / "bad.csv"
+    file.write_text(text)
+    with pytest.raises(ValueError, match="bad.csv") as error:
+        load_waypoint_csv(file)
+    assert where in str(error.value)
+
+
+HOME = (47.0, 8.0, 488.0)
+
+
+def plan_item(command, lat, lon, alt, frame=3):
+    return {"type": "SimpleItem", "command": command, "frame": frame, "autoContinue": True,
+            "params": [0, 0, 0, None, lat, lon, alt]}
+
+
+def write_plan(directory, items, name="mission.plan"):
+    file = directory / name
+    file.write_text(json.dumps({"fileType": "Plan", "version": 1, "mission": {
+        "version": 2, "items": items, "plannedHomePosition": list(HOME)}}))
+    return file
+
+
+def test_qgc_plan_loader_converts_to_local_nwu(tmp_path):
+    metres_per_degree = math.radians(1.0) * EARTH_RADIUS_M  # 111 195 m
+    north = 0.001 * metres_per_degree
+    west = -0.001 * metres_per_degree * math.cos(math.radians(HOME[0]))  # east of home
+    file = write_plan(tmp_path, [
+        plan_item(22, HOME[0], HOME[1], 10.0),                # take off to 10 m over home
+        plan_item(16, HOME[0] + 0.001, HOME[1], 10.0),        # 111 m north
+        plan_item(16, HOME[0] + 0.001, HOME[1] + 0.001, HOME[2] + 10.0, frame=0),  # east, AMSL
+        plan_item(21, None, None, 0.0)])                      # land where it is
+    path = load_qgc_plan(file, cruise_speed=2.0)
+    expected = [(0, 0, 0), (0, 0, 10), (north, 0, 10), (north, west, 10), (north, west, 0)]
+    legs = [max(1.0, math.dist(a, b) / 2.0) for a, b in zip(expected, expected[1:])]
+    assert path.times == pytest.approx(np.concatenate([[0.0], np.cumsum(legs)]))
+    for t, position in zip(path.times, expected):
+        assert path.sample(t).position == pytest.approx(position, abs=1e-6)
+    assert north == pytest.approx(111.195, abs=1e-3) and west == pytest.approx(-75.835, abs=1e-3)
+    # short legs still take at least 1 s
+    short = load_qgc_plan(write_plan(tmp_path, [plan_item(22, None, None, 0.5)], "s.plan"))
+    assert short.times == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{not json", "not JSON"),
+    (json.dumps({"mission": {"items": []}}), "plannedHomePosition"),
+    (json.dumps({"version": 1}), "mission"),
+    (json.dumps({"mission": {"items": [plan_item(178, 0, 0, 0)],
+                             "plannedHomePosition": list(HOME)}}), "unsupported command 178"),
+    (json.dumps({"mission": {"items": [{"type": "ComplexItem"}],
+                             "plannedHomePosition": list(HOME)}}), "SimpleItem"),
+    (json.dumps({"mission": {"items": [{"type": "SimpleItem", "command": 16, "params": [0, 0]}],
+                             "plannedHomePosition": list(HOME)}}), "params"),
+    (json.dumps({"mission": {"items": [], "plannedHomePosition": list(HOME)}}), "at least 2"),
+])
+def test_qgc_plan_loader_errors_name_the_file(tmp_path, content, message):
+    file = tmp_path / "broken.plan"
+    file.write_text(content)
+    with pytest.raises(ValueError, match=message) as error:
+        load_qgc_plan(file)
+    assert "broken.plan" in str(error.value)
+
+
+def test_make_trajectory_by_name_and_file(tmp_path):
+    assert TRAJECTORIES == ("paper", "hover", "step")
+    assert isinstance(make_trajectory("paper"), PaperTrajectory)
+    assert make_trajectory("paper", z0=5.0).initial().position[2] == 5.0
+    assert make_trajectory("hover", position=(1, 2, 3)).initial().position == (1.0, 2.0, 3.0)
+    assert isinstance(make_trajectory("step"), Step)
+    csv_file = tmp_path / "w.csv"
+    csv_file.write_text("t,x,y,z\n0,0,0,1\n2,1,0,1\n")
+    assert make_trajectory(str(csv_file)).duration == 2.0
+    plan = write_plan(tmp_path, [plan_item(22, None, None, 4.0)])
+    assert make_trajectory(str(plan), cruise_speed=0.5).duration == pytest.approx(8.0)
+    with pytest.raises(ValueError, match="unknown trajectory"):
+        make_trajectory("figure8")
+    with pytest.raises(ValueError, match="bad options"):
+        make_trajectory("hover", altitude=3.0)
