@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightctl.control.quad import Measurement, QuadController
+from flightctl.param_decls import default_params
 
+from .param_decls import default_sim_params
 from .simulation import Simulation, trim_on_reference
 
 DIVERGENCE_POSITION_ERROR_M = 5.0
@@ -46,12 +48,22 @@ def control_divider(physics_rate_hz: float, control_rate_hz: float) -> int:
     return n
 
 
+def validated(values, param_set) -> dict:
+    """Every value checked against its declaration before any simulation (raises ParamError
+    naming each bad one); missing names take their declared defaults."""
+    param_set.update(dict(values))
+    return param_set.as_dict()
+
+
 def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float | None = None,
                duration: float | None = None, record: bool = False, start: str = "air",
                progress=None) -> FlightResult:
     """Fly ``trajectory`` with the controller of ``controller_params`` on the simulator of
     ``sim_params`` and score it (eq 36 RMSE of position and of xi over the flight)."""
-    controller_params = dict(controller_params)
+    controller_params = validated(controller_params, default_params())
+    sim_params = validated(sim_params, default_sim_params())
+    if start not in ("air", "ground"):
+        raise ValueError(f"start must be 'air' or 'ground', not {start!r}")
     rate = float(control_rate_hz or controller_params["LOOP_RATE_HZ"])
     initial = trim_on_reference(trajectory.sample(0.0)) if start == "air" else None
     sim = Simulation(sim_params, initial_state=initial)

@@ -22,13 +22,15 @@ class ExtremeLearningMachine:
         self.n_hidden = n_hidden
         weights = rng.uniform(-1.0, 1.0, size=(n_hidden, n_inputs))
         self.bias = rng.uniform(-1.0, 1.0, size=n_hidden)
-        # fold the normalisation into the weights once: U (x / s) = (U / s) x
-        self.scaled_weights = weights / scale
         self.input_weights = weights
+        # sigmoid(a) = (1 + tanh(a / 2)) / 2 (no overflow for any a); fold the normalisation, the
+        # 1/2 and the bias into one matrix once: a / 2 = [U / (2 s), b / 2] [x; 1]
+        self._half_weights = np.hstack([weights / (2.0 * scale), self.bias[:, None] / 2.0])
 
     def features(self, inputs) -> np.ndarray:
         """mu(x) in (0, 1)^h for an input vector of length m."""
-        z = self.scaled_weights @ np.asarray(inputs, dtype=float)
-        z += self.bias
-        np.clip(z, -40.0, 40.0, out=z)
-        return 1.0 / (1.0 + np.exp(-z))
+        z = self._half_weights @ np.array([*inputs, 1.0])
+        np.tanh(z, out=z)
+        z += 1.0
+        z *= 0.5
+        return z

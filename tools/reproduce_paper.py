@@ -1,0 +1,173 @@
+#!/usr/bin/env python3
+"""Reproduce the paper's Table 3 and figures 1-7, plus an ablation, with the in-process runner.
+
+Flies the paper's scenario (eq 34-35 with the landing) in the conditions ideal, wind (eq 37) and
+wind + noise (averaged over seeds), and the ablation variants over ideal, wind, wind_noise,
+mismatch and strong_wind (DESIGN.md section 3).  Prints a table, optionally writes JSON and PNG
+figures.  Runs are independent and seeded, spread over worker processes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from flightctl import plots  # noqa: E402
+from flightctl.control.quad import VARIANTS  # noqa: E402
+from flightctl.param_decls import default_params  # noqa: E402
+from flightctl.params import ParamError  # noqa: E402
+from flightctl.trajectory import PaperTrajectory  # noqa: E402
+from sim_bridge.param_decls import default_sim_params  # noqa: E402
+from sim_bridge.runner import run_flight  # noqa: E402
+from sim_bridge.scenarios import CONDITIONS, PAPER_TABLE3, apply_condition, is_noisy  # noqa: E402
+
+MAIN_CONDITIONS = ("ideal", "wind", "wind_noise")
+ABLATION_CONDITIONS = ("ideal", "wind", "wind_noise", "mismatch", "strong_wind")
+FIGURE_RUNS = {("full", "ideal", 0), ("full", "wind", 0), ("full", "wind_noise", 1)}
+
+
+def fly(task):
+    """Worker: one flight.  task = (variant, condition, seed, ctrl, sim, duration, record)."""
+    variant, condition, seed, ctrl, sim, duration, record = task
+    ctrl = {**ctrl, **VARIANTS[variant]}
+    ctrl, sim = apply_condition(condition, ctrl, sim, seed)
+    result = run_flight(ctrl, sim, PaperTrajectory(), duration=duration, record=record)
+    return (variant, condition, seed), result.summary(), (result.record if record else None)
+
+
+def aggregate(summaries: list[dict], seeds: list[int]) -> dict:
+    pos = [s["rmse_position"] for s in summaries]
+    entry = {"rmse_position": statistics.fmean(pos),
+             "rmse_xi": statistics.fmean(s["rmse_xi"] for s in summaries),
+             "saturation_fraction": statistics.fmean(s["saturation_fraction"] for s in summaries),
+             "diverged": any(s["diverged"] for s in summaries)}
+    if len(seeds) > 1 or seeds != [0]:
+        entry["seeds"] = seeds
+        entry["rmse_position_std"] = statistics.stdev(pos) if len(pos) > 1 else 0.0
+        entry["rmse_position_runs"] = pos
+    return entry
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--params", default=str(ROOT / "params/paper.params"), help="flightctl parameter file")
+    ap.add_argument("--sim-params", default=str(ROOT / "params/sim_paper.params"), help="sim_bridge parameter file")
+    ap.add_argument("--seeds", type=int, default=5, help="noise seeds per noisy condition (default 5)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated ablation variants")
+    ap.add_argument("--conditions", default=",".join(ABLATION_CONDITIONS), help="comma-separated conditions")
+    ap.add_argument("--duration", type=float, default=None, help="flight length in s (default: the paper's 50 s)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    ap.add_argument("--figures", metavar="DIR", help="write paper-style PNG figures here")
+    args = ap.parse_args(argv)
+
+    try:
+        ctrl_set, sim_set = default_params(), default_sim_params()
+        ctrl_set.load(args.params)
+        sim_set.load(args.sim_params)
+    except (ParamError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    variants = [v for v in args.variants.split(",") if v]
+    conditions = [c for c in args.conditions.split(",") if c]
+    for name, known in (("variant", VARIANTS), ("condition", CONDITIONS)):
+        for item in (variants if name == "variant" else conditions):
+            if item not in known:
+                print(f"error: unknown {name} {item!r}; allowed: {', '.join(known)}", file=sys.stderr)
+                return 2
+    if args.seeds < 1:
+        print("error: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    if "full" not in variants:
+        variants.insert(0, "full")
+    conditions = list(dict.fromkeys([*MAIN_CONDITIONS, *conditions]))
+
+    ctrl, sim = ctrl_set.as_dict(), sim_set.as_dict()
+    tasks = []
+    for variant in variants:
+        for condition in conditions:
+            if variant != "full" and condition not in args.conditions.split(","):
+                continue
+            for seed in (range(1, args.seeds + 1) if is_noisy(condition) else [0]):
+                record = bool(args.figures) and (variant, condition, seed) in FIGURE_RUNS
+                tasks.append((variant, condition, seed, ctrl, sim, args.duration, record))
+
+    start = time.perf_counter()
+    results, records = {}, {}
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        futures = [pool.submit(fly, t) for t in tasks]
+        for done, fut in enumerate(as_completed(futures), 1):
+            key, summary, record = fut.result()
+            results[key] = summary
+            if record is not None:
+                records[key] = record
+            print(f"[{done:3d}/{len(tasks)}] {key[0]:>7s} {key[1]:<12s} seed {key[2]}: "
+                  f"position RMSE {summary['rmse_position']:.5f} m  ({time.perf_counter() - start:5.1f} s)",
+                  file=sys.stderr, flush=True)
+
+    def entry(variant, condition):
+        keys = sorted(k for k in results if k[0] == variant and k[1] == condition)
+        return aggregate([results[k] for k in keys], [k[2] for k in keys])
+
+    report = {"conditions": {c: entry("full", c) for c in MAIN_CONDITIONS},
+              "ablation": {v: {c: entry(v, c) for c in conditions
+                               if any(k[0] == v and k[1] == c for k in results)} for v in variants},
+              "paper_table3": PAPER_TABLE3,
+              "params": {"controller": args.params, "simulator": args.sim_params},
+              "wall_time_s": time.perf_counter() - start}
+    print_report(report)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.figures:
+        write_figures(Path(args.figures), records)
+    failed = any(e.get("diverged") for v in report["ablation"].values() for e in v.values())
+    return 1 if failed else 0
+
+
+def print_report(report: dict) -> None:
+    print("\nTable 3 reproduction (variant full, position RMSE over [x, y, z], eq 36)")
+    print(f"{'condition':<12} {'position RMSE [m]':>22} {'xi RMSE':>10} {'paper':>9} {'ratio':>7} {'saturated':>10}")
+    for c, e in report["conditions"].items():
+        pos = f"{e['rmse_position']:.5f}"
+        if "rmse_position_std" in e:
+            pos += f" ± {e['rmse_position_std']:.5f}"
+        paper = PAPER_TABLE3[c]
+        print(f"{c:<12} {pos:>22} {e['rmse_xi']:>10.2e} {paper:>9.5f} {e['rmse_position'] / paper:>7.3f} "
+              f"{100 * e['saturation_fraction']:>9.3f}%")
+    conditions = list(next(iter(report["ablation"].values())).keys())
+    print("\nAblation: position RMSE [m] / xi RMSE (noise entries are seed means)")
+    print(f"{'variant':<8}" + "".join(f"{c:>24}" for c in conditions))
+    for v, row in report["ablation"].items():
+        cells = "".join(f"{row[c]['rmse_position']:>11.5f} / {row[c]['rmse_xi']:.2e}" if c in row else f"{'-':>24}"
+                        for c in conditions)
+        print(f"{v:<8}{cells}")
+    print(f"\nwall time {report['wall_time_s']:.1f} s")
+
+
+def write_figures(out: Path, records: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    names = {("full", "ideal", 0): "ideal", ("full", "wind", 0): "wind", ("full", "wind_noise", 1): "wind_noise"}
+    for key, rec in records.items():
+        label = names[key]
+        nice = label.replace("_", " + ")
+        plots.trajectory_3d(rec, out / f"trajectory_{label}.png", f"Quadrotor trajectory ({nice})")
+        plots.rotor_thrusts(rec, out / f"thrusts_{label}.png", f"Rotor thrusts ({nice})")
+        plots.state_observer(rec, out / f"observer_{label}.png", f"State observer ({nice})")
+        plots.disturbance_estimate(rec, out / f"disturbance_{label}.png", f"Disturbance estimate ({nice})")
+    plots.tracking_errors({names[k]: r for k, r in records.items()}, out / "errors.png", "Tracking errors")
+    print(f"wrote figures to {out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
