@@ -85,6 +85,9 @@ class QuadController:
                                           n_hidden=int(self.params["NN_HIDDEN"]),
                                           seed=int(self.params["NN_SEED"]))
         self.guidance = Guidance(self._guidance_gains())
+        self._yaw = None
+        self.rejected_measurements = 0
+        self._last_output: ControlOutput | None = None
 
     def _guidance_gains(self) -> GuidanceGains:
         p = self.params
@@ -105,6 +108,14 @@ class QuadController:
     def reset(self) -> None:
         """Forget everything learned (on disarm, landing, mode change)."""
         self.inner.reset(u_prev=self.model.trim_input())
+        self._yaw = None
+
+    def _continuous_yaw(self, psi: float) -> float:
+        """Unwrap the measured yaw so the error never sees the +-pi seam."""
+        if self._yaw is not None:
+            psi = self._yaw + math.remainder(psi - self._yaw, 2.0 * math.pi)
+        self._yaw = psi
+        return psi
 
     @staticmethod
     def xi_of(measurement: Measurement):
@@ -115,9 +126,43 @@ class QuadController:
 
     def step(self, measurement: Measurement, t: float, dt: float) -> ControlOutput:
         reference = self.trajectory.sample(t)
+        if not _finite_measurement(measurement):
+            return self._hold(reference)  # never let a bad sample into the estimator
         xi, xi_dot = self.xi_of(measurement)
-        att = self.guidance.update(reference, measurement.position, measurement.velocity, xi[3])
-        thrusts = self.inner.step(xi, xi_dot, att.xi, att.xi_dot, att.xi_ddot, dt)
+        psi = self._continuous_yaw(xi[3])
+        xi = (xi[0], xi[1], xi[2], psi)
+        att = self.guidance.update(reference, measurement.position, measurement.velocity, psi)
+        xi_des = att.xi
+        yaw_des = psi + math.remainder(xi_des[3] - psi, 2.0 * math.pi)  # the short way round
+        if yaw_des != xi_des[3]:
+            att.xi = xi_des = (xi_des[0], xi_des[1], xi_des[2], yaw_des)
+        thrusts = self.inner.step(xi, xi_dot, xi_des, att.xi_dot, att.xi_ddot, dt)
         t_max = self.model.thrust_max
         commands = [math.sqrt(tt / t_max) for tt in thrusts]  # T = T_max u^2 (DESIGN.md 4)
-        return ControlOutput(thrusts, commands, reference, att, xi, xi_dot, self.inner.status.saturated)
+        out = ControlOutput(thrusts, commands, reference, att, xi, xi_dot, self.inner.status.saturated)
+        self._last_output = out
+        return out
+
+    def _hold(self, reference) -> ControlOutput:
+        """A rejected sample: repeat the last command (trim before the first) and change nothing."""
+        self.rejected_measurements += 1
+        last = self._last_output
+        if last is None:
+            thrusts = list(self.model.trim_input())
+            commands = [math.sqrt(tt / self.model.thrust_max) for tt in thrusts]
+            att = AttitudeReference((reference.position[2], 0.0, 0.0, reference.yaw), (0.0,) * 4,
+                                    (0.0,) * 4, (0.0, 0.0, 0.0), 0.0, False)
+            return ControlOutput(thrusts, commands, reference, att, att.xi, (0.0,) * 4, False)
+        return ControlOutput(list(last.thrusts), list(last.rotor_commands), reference,
+                             last.attitude_reference, last.xi, last.xi_dot, last.saturated)
+
+
+def _finite_measurement(m: Measurement) -> bool:
+    try:
+        values = (*m.position, *m.velocity, *m.quaternion, *m.rates)
+    except TypeError:
+        return False
+    if not all(math.isfinite(v) for v in values):
+        return False
+    qn = m.quaternion[0] ** 2 + m.quaternion[1] ** 2 + m.quaternion[2] ** 2 + m.quaternion[3] ** 2
+    return abs(qn - 1.0) < 1e-3
