@@ -1,0 +1,74 @@
+"""MAVLink messages <-> the controller's quantities.  Every frame change goes through
+:mod:`flightctl.frames`; nothing here flips a sign itself.
+
+Inbound (DESIGN.md section 4): ODOMETRY is preferred (floats, microsecond stamp); from a simulator
+that sends only HIL_SENSOR and HIL_STATE_QUATERNION, attitude, position and velocity come from
+HIL_STATE_QUATERNION and body rates from HIL_SENSOR's gyro, with HIL_SENSOR's time_usec as clock.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flightctl import frames
+from flightctl.control.quad import Measurement
+
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_FRD = 12
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP = 1
+# POSITION_TARGET_LOCAL_NED.type_mask: position, velocity and acceleration given; force, yaw, yaw rate ignored
+TARGET_TYPE_MASK_PVA = 0b0000_1100_0000_0000 | (1 << 9)
+
+
+@dataclass(slots=True)
+class StateSample:
+    time_usec: int
+    measurement: Measurement
+    source: str  # "odometry" or "hil_state"
+
+
+def _finite(values) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def sample_from_odometry(msg) -> StateSample | None:
+    """ODOMETRY (LOCAL_NED pose, BODY_FRD twist) -> paper-frame measurement; None if unusable."""
+    if msg.frame_id != MAV_FRAME_LOCAL_NED:
+        return None
+    q_ned = tuple(msg.q)
+    position_ned = (msg.x, msg.y, msg.z)
+    twist = (msg.vx, msg.vy, msg.vz)
+    rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+    if not _finite(q_ned + position_ned + twist + rates_frd):
+        return None
+    velocity_ned = frames.body_frd_to_ned(q_ned, twist) if msg.child_frame_id == MAV_FRAME_BODY_FRD else twist
+    return StateSample(msg.time_usec, Measurement(
+        frames.vec_ned_to_nwu(position_ned), frames.vec_ned_to_nwu(velocity_ned),
+        frames.quat_ned_to_nwu(q_ned), frames.rates_frd_to_flu(rates_frd)), "odometry")
+
+
+def sample_from_hil(state_msg, sensor_msg, home=frames.PX4_SITL_HOME) -> StateSample | None:
+    """The fallback: HIL_STATE_QUATERNION's pose and velocity, HIL_SENSOR's gyro and clock."""
+    q_ned = tuple(state_msg.attitude_quaternion)
+    position_ned = frames.global_int_to_ned(state_msg.lat, state_msg.lon, state_msg.alt, home)
+    velocity_ned = tuple(frames.cmps_to_mps(v) for v in (state_msg.vx, state_msg.vy, state_msg.vz))
+    rates_frd = (sensor_msg.xgyro, sensor_msg.ygyro, sensor_msg.zgyro)
+    if not _finite(q_ned + position_ned + velocity_ned + rates_frd):
+        return None
+    return StateSample(sensor_msg.time_usec, Measurement(
+        frames.vec_ned_to_nwu(position_ned), frames.vec_ned_to_nwu(velocity_ned),
+        frames.quat_ned_to_nwu(q_ned), frames.rates_frd_to_flu(rates_frd)), "hil_state")
+
+
+def target_fields(reference):
+    """POSITION_TARGET_LOCAL_NED's position, velocity and acceleration (NED) of a reference."""
+    return (frames.vec_nwu_to_ned(reference.position), frames.vec_nwu_to_ned(reference.velocity),
+            frames.vec_nwu_to_ned(reference.acceleration))
+
+
+def euler_ned(quaternion_nwu):
+    """(roll, pitch, yaw) of the vehicle in NED/FRD, as ATTITUDE reports it."""
+    from flightctl.rotations import quat_to_euler
+    return frames.euler_nwu_to_ned(quat_to_euler(quaternion_nwu))
