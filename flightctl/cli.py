@@ -27,7 +27,8 @@ LOCKSTEP_RATE_HZ = 250.0  # PX4's rate on this link; k1 dt = 0.8 <= 1.2 with the
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="flightctl", description=__doc__.split("\n\n")[1],
-                                 epilog=__doc__.split("\n\n", 2)[2],
+                                 epilog=__doc__.split("\n\n", 2)[2] + "\nsubcommands:\n" + "".join(
+                                     f"  flightctl {k:<9} {v}\n" for k, v in SUBCOMMANDS.items()),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     where = ap.add_mutually_exclusive_group()
     where.add_argument("--udp", type=int, metavar="PORT", help="vehicle at UDP 127.0.0.1:PORT (default 14550)")
@@ -174,8 +175,21 @@ def fly(args) -> int:
     return 0
 
 
+SUBCOMMANDS = {
+    "params": "inspect, check, diff and export parameter files (flightctl params --help)",
+    "campaign": "Monte Carlo campaigns on the in-process simulator (flightctl campaign --help)",
+}
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "params":
+        from flightctl.params_cli import main as params_main
+        return params_main(argv[1:], prog="flightctl params")
+    if argv and argv[0] == "campaign":
+        # campaigns fly the simulator in process; flightctl never imports the true plant, so it
+        # hands over to sim_bridge's campaign runner as a separate program (as --with-sim does)
+        os.execv(sys.executable, [sys.executable, "-m", "sim_bridge.campaign", *argv[1:]])
     args = build_parser().parse_args(argv)
     return fly(args)
 

@@ -112,6 +112,7 @@ class MavLink:
         self._sent_ok = False
         self._pending: list[Received] = []
         self._tlog = None
+        self._batch: list[bytes] | None = None
 
     # ---- construction ----------------------------------------------------------------------
 
@@ -238,7 +239,29 @@ class MavLink:
         self.mav.send(msg)
         return self._sent_ok
 
+    def send_batch(self, msgs) -> bool:
+        """Encode several messages (one sample's worth) and send them in one datagram / write.
+        pymavlink still encodes each one (sequence numbers, signing); only the write is shared."""
+        self._batch = []
+        try:
+            for msg in msgs:
+                self.mav.send(msg)
+            frames = self._batch
+        finally:
+            self._batch = None
+        self._sent_ok = False
+        if frames:
+            self._write(b"".join(frames), frames)
+        return self._sent_ok
+
     def _transmit(self, frame: bytes) -> None:
+        if self._batch is not None:
+            self._batch.append(frame)
+            return
+        self._write(frame, (frame,))
+
+    def _write(self, data: bytes, frames) -> None:
+        frame = data
         if self._closed:
             raise LinkClosedError(f"{self._description}: closed")
         if self._peer is None or self._sock is None:
@@ -259,7 +282,9 @@ class MavLink:
                 self._peer_closed = True
                 raise LinkClosedError(f"{self._description}: TCP send failed: {exc}") from exc
         if self._tlog is not None:
-            self._tlog.write(_TLOG_STAMP.pack(time.time_ns() // 1000) + frame)
+            stamp = _TLOG_STAMP.pack(time.time_ns() // 1000)
+            for f in frames:
+                self._tlog.write(stamp + f)
         self._sent_ok = True
 
     # ---- receiving -------------------------------------------------------------------------

@@ -199,8 +199,11 @@ class FlightLoop:
             self.mission = self.mission.resolve(position)
         elif isinstance(self.mission, Truncated) and isinstance(self.mission.mission, AtStart):
             self.mission = Truncated(self.mission.mission.resolve(position), self.mission.duration)
-        if position[2] <= AIRBORNE_HEIGHT_M:
-            self.mission = TakeoffThen(self.mission, position)
+        if position[2] <= AIRBORNE_HEIGHT_M:  # a --duration limit counts the takeoff too
+            if isinstance(self.mission, Truncated):
+                self.mission = Truncated(TakeoffThen(self.mission.mission, position), self.mission.duration)
+            else:
+                self.mission = TakeoffThen(self.mission, position)
         self.controller = QuadController(self.params, self.mission)
         self.armed = True
         if not self.options.quiet:
@@ -211,14 +214,15 @@ class FlightLoop:
         mav = self.link.mav
         position, velocity, acceleration = messages.target_fields(reference)
         # the reference first, so a lockstep simulator scores the step against it
-        self.link.send(mav.position_target_local_ned_encode(
+        target = mav.position_target_local_ned_encode(
             time_usec // 1000, messages.MAV_FRAME_LOCAL_NED, messages.TARGET_TYPE_MASK_PVA,
-            *position, *velocity, *acceleration, 0.0, 0.0))
+            *position, *velocity, *acceleration, 0.0, 0.0)
         controls = [float(u) for u in commands] + [0.0] * 12
         mode = (messages.MAV_MODE_FLAG_SAFETY_ARMED | messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                 if self.armed else messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         flags = messages.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.options.lockstep else 0
-        self.link.send(mav.hil_actuator_controls_encode(time_usec, controls, mode, flags))
+        command = mav.hil_actuator_controls_encode(time_usec, controls, mode, flags)
+        self.link.send_batch((target, command))  # one datagram; the target first, as scored
 
     def _heartbeat(self) -> None:
         mav = self.link.mav

@@ -19,8 +19,6 @@ from os import PathLike
 from typing import Sequence
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 
 Vec3 = tuple[float, float, float]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
@@ -166,6 +164,9 @@ def _solve_minimum_snap(times: np.ndarray, values: np.ndarray) -> np.ndarray:
     durations = np.diff(times)
     segments, axes = len(durations), values.shape[1]
     mean = durations.mean()
+    import scipy.sparse  # lazily: only waypoint missions need it, and it costs start-up time
+    import scipy.sparse.linalg
+
     cost = scipy.sparse.block_diag([_snap_cost_matrix() * (mean / T) ** 7 for T in durations])
     rows, cols, entries, targets = [], [], [], []
 

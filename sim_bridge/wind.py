@@ -16,7 +16,6 @@ import math
 from typing import Protocol
 
 import numpy as np
-from scipy import linalg, signal
 
 Vec3 = tuple[float, float, float]
 
@@ -201,6 +200,7 @@ def _sampled_filter(num: list, den: list, dt: float):
     Returns (A_d, S, C, S0): x[k+1] = A_d x[k] + S n[k], y = C x, n ~ N(0, I); S0 draws the
     stationary initial state (x0 = S0 n).  Van Loan's method gives the noise covariance Q_d.
     """
+    from scipy import linalg, signal  # lazily: a 1 s import nobody else at start-up needs
     A, B, C, D = signal.tf2ss(num, den)
     if np.any(D != 0.0):
         raise ValueError("Dryden forming filter must be strictly proper")

@@ -1,0 +1,172 @@
+"""``sim_bridge``: the quadrotor emulator as a PX4-SITL-style simulator on a MAVLink link.
+
+Builds the Simulation from sim_bridge's parameters (defaults, then ``--params FILE``, then the
+options), opens the link, runs a :class:`~sim_bridge.endpoint.VehicleEndpoint` and prints what the
+truth says about the flight.  Exit codes: 0 completed (or stopped by SIGINT/SIGTERM), 1 controller
+lost, link closed or the port taken, 2 a bad option or parameter file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+
+from flightctl.link import LinkError, MavLink
+from flightctl.params import ParamError
+from flightctl.trajectory import PaperTrajectory
+
+from .endpoint import STARTS, EndpointConfig, VehicleEndpoint, initial_state
+from .param_decls import WIND_CODES, default_sim_params
+from .runner import control_divider
+from .simulation import Simulation
+
+PROG = "sim_bridge"
+DEFAULT_UDP_PORT, DEFAULT_TCP_PORT = 14550, 4560
+FRAME_CODES = {"plus": 0, "x": 1}
+SYSTEM_ID, COMPONENT_ID, CONTROLLER_SYSID = 1, 200, 1
+HOST = "127.0.0.1"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=PROG,
+        description="Quadrotor vehicle emulator speaking PX4's simulator MAVLink protocol: sends "
+                    "HIL_SENSOR, HIL_STATE_QUATERNION, ODOMETRY, HIL_GPS and HEARTBEAT, takes "
+                    "HIL_ACTUATOR_CONTROLS, and at the end scores the flight against the truth "
+                    "(position RMSE against the controller's POSITION_TARGET_LOCAL_NED).",
+        epilog="Exit status: 0 completed (or stopped by SIGINT/SIGTERM), 1 controller lost / link "
+               "closed / port taken, 2 bad option or parameter file.")
+    link = ap.add_mutually_exclusive_group()
+    link.add_argument("--udp", type=int, nargs="?", const=DEFAULT_UDP_PORT, metavar="PORT",
+                      help=f"bind UDP {HOST}:PORT and answer the controller that sends first "
+                           f"(default: UDP {DEFAULT_UDP_PORT})")
+    link.add_argument("--tcp", type=int, nargs="?", const=DEFAULT_TCP_PORT, metavar="PORT",
+                      help=f"be the TCP server on {HOST}:PORT, as PX4 SITL expects (default port "
+                           f"{DEFAULT_TCP_PORT})")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="simulate sample k only when its HIL_ACTUATOR_CONTROLS (time_usec = the "
+                         "sample's) arrives; deterministic, as fast as both sides allow")
+    ap.add_argument("--rate", type=float, metavar="HZ",
+                    help="sensor/command rate, a divisor of SIM_RATE_HZ (default 1000 in real "
+                         "time, 250 in lockstep)")
+    ap.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                    help="wall seconds without a command before the controller is reported lost "
+                         "(default 5)")
+    ap.add_argument("--start", choices=STARTS, default="air",
+                    help="air: in trim on the paper's reference at t = 0 (default); ground: "
+                         "resting level at z = 0 below it")
+    ap.add_argument("--frame", choices=tuple(FRAME_CODES),
+                    help="rotor geometry and wire order (SIM_FRAME): plus (the paper's) or x (PX4 quad-X)")
+    ap.add_argument("--wind", choices=tuple(WIND_CODES),
+                    help="wind model (SIM_WIND; default paper, the shear wind of eq 37)")
+    ap.add_argument("--noise", action="store_true",
+                    help="band-limited white process noise on the accelerations (SIM_NOISE_EN=1)")
+    ap.add_argument("--seed", type=int, metavar="N", help="seed of every random process (SIM_SEED)")
+    ap.add_argument("--duration", type=float, default=50.0, metavar="S",
+                    help="simulated seconds to fly (default 50, the paper's flight)")
+    ap.add_argument("--params", metavar="FILE",
+                    help="sim_bridge parameter file (.params), applied before the options above")
+    ap.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON to PATH")
+    ap.add_argument("--log", metavar="DIR", help="record the link as a .tlog in DIR")
+    ap.add_argument("--quiet", action="store_true", help="no progress or status lines on stderr")
+    return ap
+
+
+def sim_params_from_args(args) -> dict:
+    """Defaults, then the file, then the options; ParamError (file:line) on any bad value."""
+    ps = default_sim_params()
+    if args.params:
+        ps.load(args.params)
+    overrides = {}
+    if args.wind is not None:
+        overrides["SIM_WIND"] = WIND_CODES[args.wind]
+    if args.noise:
+        overrides["SIM_NOISE_EN"] = 1
+    if args.seed is not None:
+        overrides["SIM_SEED"] = args.seed
+    if args.frame is not None:
+        overrides["SIM_FRAME"] = FRAME_CODES[args.frame]
+    ps.update(overrides)
+    return ps.as_dict()
+
+
+def open_link(args) -> MavLink:
+    kw = dict(expected_sysid=CONTROLLER_SYSID, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
+    if args.tcp is not None:
+        return MavLink.tcp_server(args.tcp, HOST, **kw)
+    return MavLink.udp_server(DEFAULT_UDP_PORT if args.udp is None else args.udp, HOST, **kw)
+
+
+def format_summary(s: dict) -> str:
+    rows = [("ended", s["end"]),
+            ("mode", f"{s['mode']} at {s['rate_hz']:g} Hz"),
+            ("position RMSE (truth vs target)",
+             "n/a (no POSITION_TARGET_LOCAL_NED received)" if s["rmse_position"] is None
+             else f"{s['rmse_position']:.5f} m over {s['scored_steps']} steps"),
+            ("steps", f"{s['steps']} ({s['duration_s']:.3f} s simulated, {s['wall_s']:.2f} s wall)")]
+    td = s["touchdown"]
+    rows.append(("touchdown", "none" if td is None else
+                 f"t = {td['time_s']:.3f} s, {td['vertical_speed_mps']:.3f} m/s down, "
+                 f"{td['horizontal_speed_mps']:.3f} m/s horizontal"))
+    rows.append(("saturation fraction", f"{s['saturation_fraction']:.4f}"))
+    rows.append(("missed deadlines", "n/a (lockstep)" if s["missed_deadlines"] is None
+                 else f"{s['missed_deadlines']} (schedule slips {s['schedule_slips']})"))
+    rows.append(("commands", ", ".join(f"{k} {v}" for k, v in s["commands"].items())))
+    dropped = {k: v for k, v in s["dropped_packets"].items() if v}
+    rows.append(("dropped packets", ", ".join(f"{k} {v}" for k, v in dropped.items()) or "none"))
+    width = max(len(name) for name, _ in rows)
+    return "\n".join([f"{PROG} summary"] + [f"  {name:<{width}}  {value}" for name, value in rows])
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+
+    def say(text: str) -> None:
+        print(f"{PROG}: {text}", file=sys.stderr, flush=True)
+
+    info = (lambda text: None) if args.quiet else say
+    rate = args.rate if args.rate is not None else (250.0 if args.lockstep else 1000.0)
+    if not (args.duration > 0 and args.timeout > 0 and rate > 0):
+        say("error: --duration, --timeout and --rate must be positive")
+        return 2
+    try:
+        params = sim_params_from_args(args)
+        divider = control_divider(float(params["SIM_RATE_HZ"]), rate)
+    except (ParamError, ValueError) as exc:
+        say(f"error: {exc}")
+        return 2
+    sim = Simulation(params, initial_state(args.start, PaperTrajectory()))
+    try:
+        link = open_link(args)
+    except LinkError as exc:  # PortInUseError included: we never share a port
+        say(f"error: {exc}")
+        return 1
+    try:
+        if args.log:
+            os.makedirs(args.log, exist_ok=True)
+            path = os.path.join(args.log, time.strftime(f"{PROG}-%Y%m%d-%H%M%S.tlog"))
+            link.open_tlog(path)
+            info(f"logging the link to {path}")
+        config = EndpointConfig(rate, divider, args.duration, args.lockstep, args.timeout)
+        endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, frame: endpoint.request_stop("interrupted"))
+        host, port = link.local_address
+        info(f"{'TCP' if args.tcp is not None else 'UDP'} {host}:{port}, start {args.start}, "
+             f"wind {sim.wind_name}, waiting for a controller (system {CONTROLLER_SYSID})")
+        end = endpoint.run()
+    finally:
+        link.close()
+    summary = endpoint.summary(end)
+    print(format_summary(summary), flush=True)
+    if args.summary_json:
+        with open(args.summary_json, "w", encoding="utf-8") as f:
+            json.dump(summary, f, indent=2)
+    return 0 if end in ("completed", "interrupted") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

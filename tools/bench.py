@@ -1,0 +1,201 @@
+#!/usr/bin/env python3
+"""Loop-timing benchmark: prints one table (and writes it as JSON with --json PATH).
+
+Figures, measured with params/paper.params (flightctl) and params/sim_paper.params (sim_bridge):
+  controller_step_us         estimator + controller + guidance per step, in process, on the paper's flight
+  plant_step_us              one RK4 physics step with the disturbance model
+  inprocess_realtime_factor  simulated s per wall s of the whole in-process flight (1 kHz)
+  lockstep_realtime_factor   the same over MAVLink lockstep (both processes, 250 Hz)
+  latency_us                 flightctl: state received -> command sent, real time at 1 kHz
+  roundtrip_us               sim_bridge: state sent -> its command received, real time at 1 kHz
+  missed_deadline_fraction   sim_bridge steps with no fresh command, real time at 1 kHz
+  echo_floor_us              a bare pymavlink ping-pong on loopback with the same messages
+  roundtrip_over_floor       roundtrip p50 / echo floor p50
+Timings on a shared 2-core machine are noisy: compare the ratios of one run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MAVLINK20", "1")
+
+from flightctl.control.quad import Measurement, QuadController  # noqa: E402
+from flightctl.param_decls import default_params  # noqa: E402
+from flightctl.trajectory import PaperTrajectory  # noqa: E402
+from sim_bridge.param_decls import default_sim_params  # noqa: E402
+from sim_bridge.runner import run_flight  # noqa: E402
+from sim_bridge.simulation import Simulation, trim_on_reference  # noqa: E402
+
+PAPER = ROOT / "params" / "paper.params"
+SIM_PAPER = ROOT / "params" / "sim_paper.params"
+
+
+def percentiles(values_us) -> dict:
+    a = np.asarray(values_us, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def log(msg: str) -> None:
+    print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+
+def load_params(ctrl_file=PAPER, sim_file=SIM_PAPER):
+    ctrl, sim = default_params(), default_sim_params()
+    ctrl.load(ctrl_file)
+    sim.load(sim_file)
+    return ctrl.as_dict(), sim.as_dict()
+
+
+def bench_steps(ctrl, sim_params, seconds: float = 10.0):
+    """Time controller.step and one physics step separately along the paper's flight."""
+    trajectory = PaperTrajectory()
+    sim = Simulation(sim_params, trim_on_reference(trajectory.sample(0.0)))
+    controller = QuadController(ctrl, trajectory)
+    dt = sim.dt
+    clock = time.perf_counter_ns
+    ctrl_ns, plant_ns = [], []
+    for k in range(int(seconds / dt)):
+        m = Measurement(*sim.measure())
+        t0 = clock()
+        out = controller.step(m, k * dt, dt)
+        t1 = clock()
+        sim.step(out.rotor_commands)
+        t2 = clock()
+        ctrl_ns.append(t1 - t0)
+        plant_ns.append(t2 - t1)
+    return percentiles(np.array(ctrl_ns) * 1e-3), percentiles(np.array(plant_ns) * 1e-3)
+
+
+def bench_inprocess(ctrl, sim_params) -> float:
+    start = time.perf_counter()
+    result = run_flight(ctrl, sim_params, PaperTrajectory())
+    return result.duration_s / (time.perf_counter() - start)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fly(extra, tmp: Path, timeout: float = 300.0):
+    fc_json, sim_json = tmp / "fc.json", tmp / "sim.json"
+    cmd = [sys.executable, "-m", "flightctl.cli", "--udp", str(free_udp_port()), "--with-sim", "--gcs", "0",
+           "--quiet", "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--summary-json", str(fc_json),
+           *extra, "--", "--summary-json", str(sim_json)]
+    start = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(f"flight failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return json.loads(fc_json.read_text()), json.loads(sim_json.read_text()), wall
+
+
+def bench_echo_floor(count: int = 3000) -> dict:
+    """Round trip of the simulator's three state messages -> the controller's two answers,
+    against a peer that only parses and answers (no physics, no controller)."""
+    from pymavlink.dialects.v20 import common as mavlink
+    port = free_udp_port()
+    peer = subprocess.Popen([sys.executable, str(ROOT / "tools" / "echo_peer.py"), "--port", str(port),
+                             "--count", str(count)])
+    try:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(2.0)
+
+        class Sink:
+            def write(self, data):
+                pass
+        mav = mavlink.MAVLink(Sink(), srcSystem=1, srcComponent=200)
+        time.sleep(0.3)
+        samples = []
+        for k in range(count):
+            t_usec = k * 1000
+            sensor = mav.hil_sensor_encode(t_usec, *([0.0] * 14), 0x1FFF, 0)
+            state = mav.hil_state_quaternion_encode(t_usec, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+            odom = mav.odometry_encode(t_usec, 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                       [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20, 0, 0, 0)
+            t0 = time.perf_counter_ns()
+            for m in (sensor, state, odom):
+                sock.sendto(m.pack(mav), ("127.0.0.1", port))
+            got = 0
+            while got < 2:
+                data = sock.recv(2048)
+                got += len(mav.parse_buffer(data) or [])
+            samples.append((time.perf_counter_ns() - t0) * 1e-3)
+        return percentiles(samples[100:])
+    finally:
+        peer.wait(timeout=10)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    ap.add_argument("--realtime-seconds", type=float, default=10.0, help="length of the real-time flight (default 10)")
+    args = ap.parse_args(argv)
+    import pymavlink
+    ctrl, sim_params = load_params()
+    results = {"params": {"controller": str(PAPER.relative_to(ROOT)), "simulator": str(SIM_PAPER.relative_to(ROOT))}}
+    log("controller and plant steps (10 s of the paper's flight)")
+    results["controller_step_us"], results["plant_step_us"] = bench_steps(ctrl, sim_params)
+    log("in-process flight (50 s)")
+    results["inprocess_realtime_factor"] = bench_inprocess(ctrl, sim_params)
+    with tempfile.TemporaryDirectory() as tmp:
+        log("lockstep flight over MAVLink (50 s at 250 Hz)")
+        fc, sim, wall = fly(["--lockstep"], Path(tmp))
+        results["lockstep_realtime_factor"] = fc["duration_s"] / wall
+        results["lockstep_wall_s"] = wall
+        log(f"real-time flight at 1 kHz ({args.realtime_seconds:g} s)")
+        fc, sim, wall = fly(["--duration", f"{args.realtime_seconds:g}"], Path(tmp))
+        results["latency_us"] = fc["loop"]["latency_us"]
+        results["realtime_compute_us"] = fc["loop"]["compute_us"]
+        results["roundtrip_us"] = sim.get("roundtrip_us")
+        results["missed_deadline_fraction"] = sim["missed_deadlines"] / max(sim["steps"], 1)
+        results["realtime_rmse_position"] = fc["rmse_position"]
+    log("bare pymavlink echo floor")
+    results["echo_floor_us"] = bench_echo_floor()
+    rt = results["roundtrip_us"]
+    results["roundtrip_over_floor"] = (rt["p50"] / results["echo_floor_us"]["p50"]) if rt else None
+    results["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                          "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+                          "pymavlink": getattr(pymavlink, "__version__", "?")}
+    print_table(results)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def print_table(r: dict) -> None:
+    def fmt(v):
+        if isinstance(v, dict) and "p50" in v:
+            return f"p50 {v['p50']:8.1f}  p99 {v['p99']:8.1f}  max {v['max']:9.1f}"
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+    print(f"\n{'figure':<28} value")
+    for key in ("controller_step_us", "plant_step_us", "inprocess_realtime_factor", "lockstep_realtime_factor",
+                "lockstep_wall_s", "latency_us", "realtime_compute_us", "roundtrip_us", "missed_deadline_fraction",
+                "echo_floor_us", "roundtrip_over_floor", "realtime_rmse_position"):
+        print(f"{key:<28} {fmt(r.get(key))}")
+    m = r["machine"]
+    print(f"{'machine':<28} {m['processor']}, {m['cpus']} cpus, Python {m['python']}, numpy {m['numpy']}, "
+          f"pymavlink {m['pymavlink']}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
