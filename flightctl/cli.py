@@ -185,7 +185,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "params":
         from flightctl.params_cli import main as params_main
-        return params_main(argv[1:], prog="flightctl params")
+        return params_main(argv[1:], prog="flightctl params", factory=default_params, compid=1)
     if argv and argv[0] == "campaign":
         # campaigns fly the simulator in process; flightctl never imports the true plant, so it
         # hands over to sim_bridge's campaign runner as a separate program (as --with-sim does)

@@ -291,8 +291,9 @@ class FlightLoop:
                 if self.gcs.param_changes:
                     changes, self.gcs.param_changes = self.gcs.param_changes, []
                     self.apply_param_changes(self.gcs.params.as_dict())
-                    if self.log is not None:
-                        self.log.note(f"set by the ground station: {changes}")
+                    if self.log is not None:  # in effect from the next sample after this one
+                        t = 0.0 if self.last_sample is None else (self.last_sample.time_usec - self.t0_usec) * 1e-6
+                        self.log.note(f"t={t:.6f} set by the ground station: {changes}")
         return self.summary()
 
     def summary(self) -> dict:

@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "HIL_ACTUATOR_CONTROLS, and at the end scores the flight against the truth "
                     "(position RMSE against the controller's POSITION_TARGET_LOCAL_NED).",
         epilog="Exit status: 0 completed (or stopped by SIGINT/SIGTERM), 1 controller lost / link "
-               "closed / port taken, 2 bad option or parameter file.")
+               "closed / port taken, 2 bad option or parameter file.  "
+               "'sim_bridge params --help': the simulator's parameters at a desk (list, show, check, diff, export).")
     link = ap.add_mutually_exclusive_group()
     link.add_argument("--udp", type=int, nargs="?", const=DEFAULT_UDP_PORT, metavar="PORT",
                       help=f"bind UDP {HOST}:PORT and answer the controller that sends first "
@@ -122,6 +123,11 @@ def format_summary(s: dict) -> str:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "params":  # the simulator's own parameters, at a desk
+        from flightctl.params_cli import main as params_main
+        from .param_decls import default_sim_params
+        return params_main(argv[1:], prog="sim_bridge params", factory=default_sim_params, compid=200)
     args = build_parser().parse_args(argv)
 
     def say(text: str) -> None:
