@@ -1,0 +1,116 @@
+"""Loop timing: the loop measures what it claims, real time keeps an absolute schedule, rates
+must divide.  Bounds are loose on purpose (a busy 2-core machine); tools/bench.py has the numbers."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightctl.link import MavLink
+from flightctl.loop import FlightLoop, LoopOptions, Truncated
+from flightctl.loop_stats import RollingPercentiles
+from flightctl.param_decls import default_params
+from flightctl.trajectory import PaperTrajectory
+from sim_bridge.param_decls import default_sim_params
+from sim_bridge.runner import run_flight
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "params" / "paper.params"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_sim(port: int, *args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "--udp", str(port), "--quiet", *args],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def fly_in_process_loop(delay_s: float) -> dict:
+    """flightctl's FlightLoop in this process against a real sim_bridge, 1 s of lockstep."""
+    port = free_port()
+    sim = start_sim(port, "--lockstep", "--duration", "1")
+    params = default_params()
+    params.load(PAPER)
+    try:
+        with MavLink.udp_client("127.0.0.1", port, expected_sysid=1) as link:
+            loop = FlightLoop(link, params.as_dict(), Truncated(PaperTrajectory(), 1.0),
+                              LoopOptions(lockstep=True, rate_hz=250.0, quiet=True, artificial_delay_s=delay_s))
+            return loop.run()
+    finally:
+        stop(sim)
+
+
+def test_an_injected_compute_delay_shows_up_in_the_reported_latency():
+    clean = fly_in_process_loop(0.0)
+    delayed = fly_in_process_loop(0.003)
+    assert clean["steps"] == delayed["steps"] == 250
+    for key in ("compute_us", "latency_us"):
+        assert delayed["loop"][key]["p50"] >= 3000.0 * 0.95  # histogram bins are 3.5 % wide
+        assert delayed["loop"][key]["p50"] > clean["loop"][key]["p50"] + 2000.0
+    # latency covers compute: receipt -> send is never shorter than the computation inside it
+    assert delayed["loop"]["latency_us"]["p50"] >= delayed["loop"]["compute_us"]["p50"] * 0.95
+
+
+def test_real_time_keeps_an_absolute_schedule(tmp_path):
+    """3 s at 1 kHz: every sample is stepped, and the wall time is the simulated time, not
+    simulated time plus the accumulated work of 3000 steps (what sleep(dt) pacing would give)."""
+    fc_json, sim_json = tmp_path / "fc.json", tmp_path / "sim.json"
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim",
+                           "--duration", "3", "--gcs", "0", "--quiet", "--params", str(PAPER),
+                           "--summary-json", str(fc_json), "--", "--summary-json", str(sim_json)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    fc, sim = json.loads(fc_json.read_text()), json.loads(sim_json.read_text())
+    assert sim["steps"] == 3000 and sim["mode"] == "realtime"
+    assert isinstance(sim["missed_deadlines"], int) and isinstance(fc["loop"]["missed_deadlines"], int)
+    assert fc["loop"]["rate_hz"] > 200.0  # it acts on the newest sample; a loaded machine skips some
+    stepping_wall = sim["wall_s"]
+    assert 3.0 <= stepping_wall < 3.0 * 1.1 + 1.0, stepping_wall
+    assert sim["missed_deadlines"] < 0.5 * sim["steps"]  # loose: the figure itself is in tools/bench.py
+
+
+def test_rates_that_do_not_divide_the_physics_rate_are_refused():
+    with pytest.raises(ValueError, match="divide"):
+        run_flight(default_params().as_dict(), default_sim_params().as_dict(), PaperTrajectory(),
+                   control_rate_hz=300.0, duration=0.1)
+    proc = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "--udp", str(free_port()), "--rate", "300"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2 and "divide" in proc.stderr
+
+
+def test_rolling_percentiles_match_numpy_within_a_bin():
+    rng = np.random.default_rng(3)
+    values = rng.lognormal(5.0, 0.7, 20000)
+    stats = RollingPercentiles()
+    start = time.perf_counter()
+    for v in values:
+        stats.add(float(v))
+    per_add_us = (time.perf_counter() - start) / len(values) * 1e6
+    s = stats.summary()
+    p50, p99 = np.percentile(values, [50, 99])
+    assert s["p50"] == pytest.approx(p50, rel=0.04)
+    assert s["p99"] == pytest.approx(p99, rel=0.04)
+    assert s["max"] == values.max()
+    assert per_add_us < 50.0  # cheap enough for every control step (loose)
