@@ -47,10 +47,39 @@ DECLARATIONS: tuple[Param, ...] = (
     _real("SIM_SNS_VEL_SD", 0.0, 0.0, 10.0, "m/s", "White measurement noise on velocity, per axis"),
     _real("SIM_SNS_ATT_SD", 0.0, 0.0, 1.0, "rad", "White measurement noise on attitude, per axis"),
     _real("SIM_SNS_RAT_SD", 0.0, 0.0, 10.0, "rad/s", "White measurement noise on body rates, per axis"),
+    # estimator-output sensor model (sim_bridge/sensors.py; --sensors light|typical sets these)
+    _real("SIM_EP_POS_SD", 0.0, 0.0, 10.0, "m", "Gauss-Markov position error std (estimator output)"),
+    _real("SIM_EP_POS_TAU", 1.0, 0.001, 1000.0, "s", "Correlation time of the position error"),
+    _real("SIM_EP_VEL_SD", 0.0, 0.0, 10.0, "m/s", "Gauss-Markov velocity error std"),
+    _real("SIM_EP_VEL_TAU", 0.25, 0.001, 1000.0, "s", "Correlation time of the velocity error"),
+    _real("SIM_EP_ATT_SD", 0.0, 0.0, 1.0, "rad", "Gauss-Markov attitude error std, per axis"),
+    _real("SIM_EP_ATT_TAU", 0.5, 0.001, 1000.0, "s", "Correlation time of the attitude error"),
+    _real("SIM_EP_ATT_WN", 0.0, 0.0, 1.0, "rad", "White part of the attitude error, per axis"),
+    _real("SIM_GYR_ND", 0.0, 0.0, 0.1, "rad/s/sqrt(Hz)", "Gyro white-noise density"),
+    _real("SIM_GYR_BIAS_SD", 0.0, 0.0, 1.0, "rad/s", "Residual gyro bias std (slow Gauss-Markov)"),
+    _real("SIM_GYR_BIAS_TAU", 100.0, 0.1, 1.0e5, "s", "Correlation time of the residual gyro bias"),
+    _real("SIM_SNS_DELAY", 0.0, 0.0, 0.2, "s", "Delay of every measured channel"),
     _int("SIM_SEED", 0, 0, 1000000, "-", "Seed of every random process of the simulator"),
     # rates
     _real("SIM_RATE_HZ", 1000.0, 100.0, 10000.0, "Hz", "Physics rate (fixed-step RK4)", reboot=True),
 )
+
+
+SENSOR_PARAMS = {  # SensorSpec field -> parameter
+    "position_sd": "SIM_EP_POS_SD", "position_tau": "SIM_EP_POS_TAU", "velocity_sd": "SIM_EP_VEL_SD",
+    "velocity_tau": "SIM_EP_VEL_TAU", "attitude_sd": "SIM_EP_ATT_SD", "attitude_tau": "SIM_EP_ATT_TAU",
+    "attitude_white": "SIM_EP_ATT_WN", "gyro_density": "SIM_GYR_ND", "gyro_bias_sd": "SIM_GYR_BIAS_SD",
+    "gyro_bias_tau": "SIM_GYR_BIAS_TAU", "delay": "SIM_SNS_DELAY",
+}
+
+
+def sensor_preset_params(name: str) -> dict:
+    """The SIM_ parameter values of a sensor preset (ideal, light, typical)."""
+    from .sensors import PRESETS
+    if name not in PRESETS:
+        raise ValueError(f"unknown sensor preset {name!r}; allowed: {', '.join(PRESETS)}")
+    spec = PRESETS[name]
+    return {param: getattr(spec, field) for field, param in SENSOR_PARAMS.items()}
 
 
 def default_sim_params() -> ParamSet:

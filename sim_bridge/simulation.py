@@ -13,6 +13,8 @@ from flightctl.control.guidance import attitude_from_acceleration, attitude_refe
 from flightctl.geometry import FRAMES
 
 from .noise import BandLimitedWhiteNoise, SensorNoise
+from .param_decls import SENSOR_PARAMS
+from .sensors import EstimatorOutputModel, SensorSpec
 from .physics.plant import Plant, trim_state
 from .physics.rigid_body import ZERO6
 from .physics.vehicle import VehicleParams
@@ -51,7 +53,7 @@ class Simulation:
         self.vehicle = vehicle_from_params(p)
         self.dt = 1.0 / float(p["SIM_RATE_HZ"])
         seed = int(p["SIM_SEED"])
-        wind_seed, process_seed, sensor_seed = np.random.SeedSequence(seed).generate_state(3)
+        wind_seed, process_seed, sensor_seed, estimator_seed = np.random.SeedSequence(seed).generate_state(4)
         self.wind_name = WIND_MODELS[int(p["SIM_WIND"])]
         self.wind = make_wind(self.wind_name, seed=int(wind_seed), **(wind_options or {}))
         self.process_noise = (BandLimitedWhiteNoise(float(p["SIM_NOISE_P"]), float(p["SIM_NOISE_TS"]),
@@ -60,6 +62,10 @@ class Simulation:
         stds = [float(p[k]) for k in ("SIM_SNS_POS_SD", "SIM_SNS_VEL_SD", "SIM_SNS_ATT_SD", "SIM_SNS_RAT_SD")]
         self.sensor_noise = SensorNoise(*stds, seed=int(sensor_seed)) if any(stds) else None
         self.plant = Plant(self.vehicle, initial_state, aero_on=bool(int(p["SIM_AERO_EN"])))
+        spec = SensorSpec(**{field: float(p[name]) for field, name in SENSOR_PARAMS.items()})
+        self.estimator = None if spec.is_ideal else EstimatorOutputModel(spec, self.dt, int(estimator_seed))
+        if self.estimator is not None:
+            self.estimator.advance(self._true_measurement())
         self.wind_now = self.wind.velocity(0.0, self.plant.position)
 
     @property
@@ -73,11 +79,18 @@ class Simulation:
         noise = self.process_noise.value(t) if self.process_noise is not None else ZERO6
         self.wind_now = wind
         self.plant.step(rotor_commands, wind, noise, self.dt)
+        if self.estimator is not None:
+            self.estimator.advance(self._true_measurement())
+
+    def _true_measurement(self):
+        plant = self.plant
+        return plant.position, plant.velocity, plant.quaternion, plant.rates
 
     def measure(self):
         """What the vehicle's sensors report: (position, velocity, quaternion, rates), NWU/FLU."""
-        plant = self.plant
-        position, velocity, q, rates = plant.position, plant.velocity, plant.quaternion, plant.rates
+        position, velocity, q, rates = self._true_measurement()
+        if self.estimator is not None:  # delayed, with the estimator-output errors and the gyro's
+            position, velocity, q, rates = self.estimator.apply(*self.estimator.delayed((position, velocity, q, rates)))
         if self.sensor_noise is not None:
             position, velocity, q, rates = self.sensor_noise.apply(position, velocity, q, rates)
         return position, velocity, q, rates
