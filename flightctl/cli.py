@@ -7,6 +7,11 @@ disturbance-observer controller, lands, disarms and prints a summary.
   flightctl --udp 14550                      fly a vehicle emulator listening on UDP 14550
   flightctl --udp 14550 --with-sim           ... starting the bundled sim_bridge first
   flightctl --udp 14550 --with-sim --lockstep -- --wind dryden --seed 3
+
+exit status: 0 mission completed, landed or disarmed on command; 2 bad option or parameter file;
+3 vehicle lost (no state for FS_LOST_T, the simulator exited, the link closed); 4 the bundled
+sim_bridge failed; 5 the flight was ended by a failsafe; 128+N stopped by signal N (130 SIGINT,
+143 SIGTERM) after FS_TERM_ACT's action.
 """
 from __future__ import annotations
 
@@ -38,10 +43,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lockstep", action="store_true", help="lockstep with the simulator (deterministic, faster than real time)")
     ap.add_argument("--rate", type=float, metavar="HZ", help=f"sensor/control rate (default {LOCKSTEP_RATE_HZ:g} in lockstep, LOOP_RATE_HZ otherwise)")
     ap.add_argument("--params", metavar="FILE", help="flightctl parameter file (.params, QGC format)")
-    ap.add_argument("--mission", default="paper", help="paper (default); hover (hold where the vehicle is found, 10 s); step (1 m north from there); or a waypoint .csv / QGC .plan file")
+    ap.add_argument("--mission", default="paper", help="paper (default); hover (hold where the vehicle is found, 10 s or --duration); step (1 m north from there); or a waypoint .csv / QGC .plan file")
     ap.add_argument("--duration", type=float, metavar="S", help="fly only the first S seconds of the mission (passed to --with-sim)")
     ap.add_argument("--frame", choices=("plus", "x"), help="rotor geometry and wire order (default: MOT_FRAME)")
     ap.add_argument("--gcs", type=int, default=14551, metavar="PORT", help="ground-station UDP port (default 14551, 0 = off)")
+    ap.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address the ground-station port binds (default 127.0.0.1)")
+    ap.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing on the ground-station port (and, with --with-sim,"
+                    " the simulator link): 32 bytes or 64 hex digits, readable by the owner only")
+    ap.add_argument("--sign-vehicle-link", action="store_true", help="with --signing-key, sign the link to an external simulator too")
+    ap.add_argument("--no-auto-arm", action="store_true", help="ground start: wait for a ground station to arm and take off")
     ap.add_argument("--log", metavar="DIR", help="write .tlog files and the controller's signals (CSV) here")
     ap.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -61,6 +71,8 @@ def _start_sim(args, rate: float) -> subprocess.Popen:
         cmd += ["--frame", args.frame]
     if args.quiet:
         cmd.append("--quiet")
+    if args.signing_key:
+        cmd += ["--signing-key", args.signing_key]
     if args.duration:
         cmd += ["--duration", f"{args.duration:g}"]
     extra = [a for a in args.sim_args if a != "--"]
@@ -70,7 +82,8 @@ def _start_sim(args, rate: float) -> subprocess.Popen:
 
 def _stop(proc: subprocess.Popen, grace: float) -> int | None:
     """Let the simulator finish on its own (its duration), else end it with SIGTERM (it then
-    prints its summary and exits 0), else kill it."""
+    prints its summary and exits 0; a SIGTERM that lands while it is already exiting kills it,
+    which is our doing, so it counts as 0), else kill it."""
     try:
         return proc.wait(timeout=grace)
     except subprocess.TimeoutExpired:
@@ -81,10 +94,20 @@ def _stop(proc: subprocess.Popen, grace: float) -> int | None:
         except ProcessLookupError:
             return proc.wait()
         try:
-            return proc.wait(timeout=wait)
+            status = proc.wait(timeout=wait)
         except subprocess.TimeoutExpired:
             continue
+        return 0 if status == -signal.SIGTERM else status
     return proc.wait()
+
+
+EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "vehicle_lost": 3, "link_closed": 3}
+
+
+def exit_status(summary: dict, signum: int | None) -> int:
+    if summary["end"] == "signal":
+        return 128 + (signum or signal.SIGTERM)
+    return EXIT_STATUS.get(summary["end"], 5)
 
 
 def print_summary(summary: dict) -> None:
@@ -99,15 +122,29 @@ def print_summary(summary: dict) -> None:
             ("loop rate [Hz]", "-" if loop["rate_hz"] is None else f"{loop['rate_hz']:.1f}"),
             ("latency p50/p99/max [us]", "-" if lat["p50"] is None else f"{lat['p50']:.0f} / {lat['p99']:.0f} / {lat['max']:.0f}"),
             ("missed deadlines", "lockstep" if loop["missed_deadlines"] is None else str(loop["missed_deadlines"])),
-            ("dropped packets", ", ".join(f"{k} {v}" for k, v in summary["dropped_packets"].items() if v) or "none")]
+            ("dropped packets", ", ".join(f"{k} {v}" for k, v in summary["dropped_packets"].items() if v) or "none"),
+            ("rejected samples", ", ".join(f"{k} {v}" for k, v in summary["rejected_samples"].items() if v) or "none"),
+            ("ended", f"{summary['end']} in mode {summary['mode']}")]
+    if summary["gcs"] is not None:
+        g = summary["gcs"]
+        counted = {**g["dropped"], **g["ignored"], **g["refused"]}
+        rows.append(("ground station", f"{g['received']} received; " + (", ".join(f"{k} {v}" for k, v in counted.items() if v)
+                                                                     or "nothing refused")))
     print("\nflightctl summary")
     for name, value in rows:
         print(f"  {name:<26} {value}")
 
 
+def _signing_key(args):
+    if not args.signing_key:
+        return None
+    from flightctl.link import load_signing_key
+    return load_signing_key(args.signing_key)
+
+
 def fly(args) -> int:
     from flightctl.link import LinkError, MavLink
-    from flightctl.loop import AtStart, FlightLoop, LoopOptions, Truncated, VehicleLost
+    from flightctl.loop import AtStart, FlightLoop, LoopOptions, Truncated
     from flightctl.trajectory import make_trajectory
 
     params = default_params()
@@ -116,19 +153,25 @@ def fly(args) -> int:
             params.load(args.params)
         if args.frame:
             params.set("MOT_FRAME", ("plus", "x").index(args.frame))
-        mission = AtStart(args.mission) if args.mission in ("hover", "step") else make_trajectory(args.mission)
+        if args.mission in ("hover", "step"):
+            mission = AtStart(args.mission, args.duration) if args.duration else AtStart(args.mission)
+        else:
+            mission = make_trajectory(args.mission)
         if args.duration is not None:
             if not args.duration > 0:
                 raise ValueError(f"--duration must be > 0, not {args.duration}")
             mission = Truncated(mission, args.duration)
-    except (ParamError, ValueError, OSError) as exc:
+        key = _signing_key(args)
+    except (ParamError, ValueError, OSError, LinkError) as exc:
         print(f"flightctl: {exc}", file=sys.stderr)
         return 2
     rate = args.rate or (LOCKSTEP_RATE_HZ if args.lockstep else float(params["LOOP_RATE_HZ"]))
     if args.udp is None and args.tcp is None:
         args.udp = 14550
     sim = _start_sim(args, rate) if args.with_sim else None
-    link = gcs = log = None
+    link = gcs = log = loop = None
+    signals = []
+    summary = None
     try:
         if args.tcp:
             host, port = args.tcp.rsplit(":", 1)
@@ -144,19 +187,34 @@ def fly(args) -> int:
                     time.sleep(0.1)
         else:
             link = MavLink.udp_client("127.0.0.1", args.udp, expected_sysid=1, source_system=1, source_component=1)
+        if key is not None and (args.with_sim or args.sign_vehicle_link):
+            link.enable_signing(key, link_id=1)
         if args.gcs:
             from flightctl.gcs import GroundStation
-            gcs = GroundStation(MavLink.udp_server(args.gcs, source_system=1, source_component=1), params)
+            gcs_link = MavLink.udp_server(args.gcs, args.bind, source_system=1, source_component=1)
+            if key is not None:
+                gcs_link.enable_signing(key, link_id=0)
+            gcs = GroundStation(gcs_link, params)
         if args.log:
             from flightctl.flight_log import FlightLog
             log = FlightLog(args.log, {"vehicle": link, "gcs": gcs.link if gcs else None})
-        loop = FlightLoop(link, params.as_dict(), mission, LoopOptions(lockstep=args.lockstep, rate_hz=rate,
-                                                                       quiet=args.quiet), gcs=gcs, log=log)
+        alive = None
+        if sim is not None:
+            alive = lambda: None if sim.poll() is None else f"sim_bridge exited with status {sim.returncode}: vehicle lost"  # noqa: E731
+        loop = FlightLoop(link, params.as_dict(), mission,
+                          LoopOptions(lockstep=args.lockstep, rate_hz=rate, quiet=args.quiet,
+                                      auto_arm=not args.no_auto_arm), gcs=gcs, log=log, vehicle_alive=alive)
+
+        def on_signal(signum, frame):  # only a flag: the loop acts on it at its next iteration
+            signals.append(signum)
+            loop.request_stop(signal.Signals(signum).name)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
         summary = loop.run()
-    except (LinkError, VehicleLost) as exc:
+    except LinkError as exc:
         print(f"flightctl: {exc}", file=sys.stderr)
         return 3
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # a SIGINT before the loop took the signals over
         print("flightctl: interrupted", file=sys.stderr)
         return 130
     finally:
@@ -165,14 +223,19 @@ def fly(args) -> int:
         for l in (link, gcs.link if gcs else None):
             if l is not None:
                 l.close()
-        sim_status = _stop(sim, 2.0) if sim is not None else None
+        grace = 2.0 if summary is not None and summary["end"] in ("completed", "landed") else 0.5
+        sim_status = _stop(sim, grace) if sim is not None else None
     print_summary(summary)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2))
-    if sim_status not in (None, 0):
+    status = exit_status(summary, signals[0] if signals else None)
+    if summary["end"] != "completed":
+        print(f"flightctl: flight ended: {summary['end']}" + (f" ({summary['end_message']})" if summary["end_message"] else "")
+              + f"; exit status {status}", file=sys.stderr)
+    if status == 0 and sim_status not in (None, 0):
         print(f"flightctl: sim_bridge exited with status {sim_status}", file=sys.stderr)
         return 4
-    return 0
+    return status
 
 
 SUBCOMMANDS = {

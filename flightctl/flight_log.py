@@ -1,5 +1,10 @@
 """Flight logs: a MAVLink telemetry log (.tlog, one per link, what pymavlink's mavlogdump.py
-reads) and the controller's internal signals as CSV, one row per control step."""
+reads), the controller's internal signals as CSV, one row per control step, and the events log
+(events.txt: mode transitions, failsafes, alarms, parameter changes), appended line by line.
+
+:meth:`FlightLog.close` flushes and closes everything; the flight loop ends its last step before
+the program calls it (a signal only sets a flag), so the CSV holds every step and the tlog ends
+on a whole frame."""
 from __future__ import annotations
 
 import csv
@@ -37,6 +42,11 @@ class FlightLog:
     def note(self, text: str) -> None:
         with open(self.directory / "events.txt", "a") as f:
             f.write(text + "\n")
+
+    def event(self, t: float, text: str) -> None:
+        """One event at loop time ``t`` (s).  Written as '<t> s  <text>', never 't=' (which marks
+        the parameter-change notes that tools read back)."""
+        self.note(f"{t:12.6f} s  " + text.replace("t=", "t :"))
 
     def close(self) -> None:
         self._csv_file.flush()

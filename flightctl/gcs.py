@@ -1,7 +1,8 @@
 """flightctl's ground-station port (DESIGN.md section 4): the autopilot as a ground station sees it.
 
-``GroundStation(link, params)`` answers whoever sends to ``link`` (a ``MavLink.udp_server``) from
-any system id but our own (ground stations default to 255), as system 1, component 1.  The flight
+``GroundStation(link, params)`` answers the ground station that sends to ``link`` (a
+``MavLink.udp_server``) from a system id the allow list admits (GCS_SYSID_ALLOW; by default any
+but our own, ground stations default to 255), as system 1, component 1.  The flight
 loop calls :meth:`GroundStation.service` every iteration; it returns at once unless
 ``SERVICE_PERIOD_S`` has passed, then drains the socket (timeout 0), answers, sends due telemetry
 and paces a parameter list.  It only reads the loop: arming, takeoff and the like go through
@@ -12,29 +13,27 @@ Frames: NWU/FLU quantities reach the wire only through :mod:`flightctl.frames` a
 :mod:`flightctl.messages`.  The controller internals (NAMED_VALUE_FLOAT ``DHAT_*``, ``NN_*``,
 ``ED_*``) are per channel of the paper's xi = (z, phi, theta, psi), not NED values.
 
-Ignored and counted in :attr:`GroundStation.ignored`: messages from our own system id
-(``own_sysid``) and messages whose target_system/target_component is neither ours nor 0
-(``wrong_target``).  Malformed input is counted by the link (``link.dropped``), which locks onto
-the first address that sends it a valid message, whatever its system id.
+The gate, the parameter protocol, STATUSTEXT and the ground station's heartbeat watch are the
+shared :class:`flightctl.gcs_port.GcsPort` (sim_bridge's parameter port is one too): messages from
+our own system id, from an id the allow list (GCS_SYSID_ALLOW) refuses, or for another target are
+ignored and counted in :attr:`GroundStation.ignored`; refusals in :attr:`GroundStation.refused`;
+malformed input by the link (``link.dropped``).  A command with an infinite parameter is denied
+(NaN is MAVLink's "unset" and is left to each command's own checks).
 """
 from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Optional
 
 from flightctl import frames, messages
+from flightctl.gcs_port import SERVICE_PERIOD_S, GcsPort
 from flightctl.link import mavlink
-from flightctl.loop import AIRBORNE_HEIGHT_M
+from flightctl.modes import AIRBORNE_HEIGHT_M
 from flightctl.param_decls import CHANNEL_NAMES
-from flightctl.params import ParamError
 from flightctl.rotations import euler_to_quat
 
-SERVICE_PERIOD_S = 0.005       # real work at most every 5 ms; also the shortest message interval
-PARAMS_PER_SERVICE = 5         # parameter list pace: ~1 PARAM_VALUE per ms, no burst floods a GCS
-STATUSTEXT_CHARS = 50
 FORCE_ARM_DISARM = 21196       # MAV_CMD_COMPONENT_ARM_DISARM param2 magic: force
 NEAR_GROUND_M = 1.0            # below this, a climbing reference is a takeoff, a sinking one a landing
 CLIMB_EPS_MPS = 0.1            # reference vertical speed that counts as climbing or sinking
@@ -117,41 +116,31 @@ def heading_cdeg(yaw_ned_rad: float) -> int:
     return int(round(math.degrees(yaw_ned_rad) * 100.0)) % 36000
 
 
-class GroundStation:
+class GroundStation(GcsPort):
     """The ground-station side of flightctl; see the module docstring.  ``home`` is the origin of
     the local frame (where the vehicle's NED positions are measured from)."""
 
     def __init__(self, link, params, home: frames.Home = frames.PX4_SITL_HOME):
-        self.link = link
-        self.params = params
+        super().__init__(link, params)
         self.home = home
-        self.param_changes: list[tuple[str, float]] = []  # accepted changes, for the loop to apply
-        self.ignored = {"own_sysid": 0, "wrong_target": 0}
-        self.received = 0                 # messages for us
         self.telemetry_errors = 0         # messages that could not be encoded (non-finite integer fields)
-        self.gcs_system: Optional[int] = None  # of the last ground station heard; None: none yet
-        self._next_service_s = 0.0
-        self._param_queue: deque[int] = deque()
-        self._text_id = 0
         self._streams = {name: _Stream(msgid, default_s, needs, getattr(self, f"_build_{name.lower()}"), default_s)
                          for name, (msgid, default_s, needs) in STREAMS.items()}
         self._handlers = {kind: getattr(self, f"_on_{kind.lower()}") for kind in (
             "COMMAND_LONG", "COMMAND_INT", "REQUEST_DATA_STREAM", "MISSION_REQUEST_LIST", "MISSION_COUNT",
-            "MISSION_CLEAR_ALL", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")}
+            "MISSION_CLEAR_ALL")}
 
     # --- the loop's entry point ---------------------------------------------------------------
     def service(self, loop) -> None:
         """Cheap unless SERVICE_PERIOD_S has passed: then poll, answer, send due telemetry."""
         now = time.monotonic()
-        if now < self._next_service_s:
+        if not self.due(now):
             return
-        self._next_service_s = now + SERVICE_PERIOD_S
         for msg, _ in self.link.poll(0.0):
             self._handle(msg, loop, now)
         if self.gcs_system is None:
             return  # nobody to talk to yet
-        for _ in range(min(PARAMS_PER_SERVICE, len(self._param_queue))):
-            self.link.send(self._param_value(self._param_queue.popleft()))
+        self.param_service.pump()
         for stream in self._streams.values():
             if stream.interval_s is not None and now >= stream.next_s:
                 stream.next_s += stream.interval_s
@@ -160,23 +149,16 @@ class GroundStation:
                 for msg in self._build(stream, loop):
                     self.link.send(msg)
 
-    def close(self) -> None:
-        self.link.close()
-
     # --- dispatch -----------------------------------------------------------------------------
     def _handle(self, msg, loop, now: float) -> None:
-        if msg.get_srcSystem() == self.link.source_system:
-            self.ignored["own_sysid"] += 1
+        first = self.gcs_system is None
+        if not self.admit(msg):
             return
-        if (getattr(msg, "target_system", 0) not in (0, self.link.source_system)
-                or getattr(msg, "target_component", 0) not in (0, self.link.source_component)):
-            self.ignored["wrong_target"] += 1
-            return
-        self.received += 1
-        if self.gcs_system is None:  # first word from a ground station: start the telemetry,
-            for i, stream in enumerate(self._streams.values()):  # one service call apart
+        if first:  # first word from a ground station: start the telemetry, one service call apart
+            for i, stream in enumerate(self._streams.values()):
                 stream.next_s = now + i * SERVICE_PERIOD_S
-        self.gcs_system = msg.get_srcSystem()
+        if self.param_service.handle(msg, loop.armed):
+            return
         handler = self._handlers.get(msg.get_type())
         if handler is not None:
             handler(msg, loop)
@@ -191,19 +173,6 @@ class GroundStation:
             self.telemetry_errors += 1
             return []
 
-    def _statustext(self, severity: int, text: str) -> None:
-        """STATUSTEXT, split into numbered 50-character chunks when longer (MAVLink 2 chunking)."""
-        data = text.encode("ascii", "replace")
-        chunks = [data[i:i + STATUSTEXT_CHARS] for i in range(0, len(data), STATUSTEXT_CHARS)] or [b""]
-        if len(chunks) == 1:
-            self.link.send(self.link.mav.statustext_encode(severity, chunks[0]))
-            return
-        if len(chunks[-1]) == STATUSTEXT_CHARS:
-            chunks.append(b"")  # the receiver knows the text ended from a chunk with a NUL in it
-        self._text_id = self._text_id % 65535 + 1
-        for seq, chunk in enumerate(chunks):
-            self.link.send(self.link.mav.statustext_encode(severity, chunk, self._text_id, seq))
-
     # --- commands -----------------------------------------------------------------------------
     def _on_command_long(self, msg, loop) -> None:
         self._command(msg, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7), loop)
@@ -213,12 +182,19 @@ class GroundStation:
 
     def _command(self, msg, p, loop) -> None:
         """Execute, then COMMAND_ACK to the sender, then any STATUSTEXT and reply messages."""
-        result, reason, replies = self._execute(msg.command, p, loop)
+        if any(math.isinf(v) for v in p):
+            result, reason, replies = mavlink.MAV_RESULT_DENIED, f"command {msg.command}: infinite parameter", []
+        else:
+            result, reason, replies = self._execute(msg.command, p, loop)
+        if result == mavlink.MAV_RESULT_UNSUPPORTED:
+            self.refused["command_unsupported"] += 1
+        elif result != mavlink.MAV_RESULT_ACCEPTED:
+            self.refused["command_denied"] += 1
         self.link.send(self.link.mav.command_ack_encode(
             msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         if reason:
             severity = mavlink.MAV_SEVERITY_ERROR if result == mavlink.MAV_RESULT_FAILED else mavlink.MAV_SEVERITY_WARNING
-            self._statustext(severity, reason)
+            self.statustext(severity, reason)
         for reply in replies:
             self.link.send(reply)
 
@@ -231,6 +207,10 @@ class GroundStation:
             return mavlink.MAV_RESULT_DENIED, f"arm/disarm: param1 {p[0]:g} is neither 1 nor 0", []
         if command in LOOP_COMMANDS:
             return self._request(loop, LOOP_COMMANDS[command])
+        if command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:  # param1 0: hold here, 1: continue the mission
+            if p[0] in (0.0, 1.0):
+                return self._request(loop, "hold" if p[0] == 0.0 else "mission_start")
+            return mavlink.MAV_RESULT_DENIED, f"pause/continue: param1 {p[0]:g} is neither 0 nor 1", []
         if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             return self._request_message(p[0], loop)
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -308,46 +288,6 @@ class GroundStation:
 
     _on_mission_clear_all = _on_mission_count
 
-    # --- parameters -----------------------------------------------------------------------------
-    def _param_value(self, index: int):
-        p = self.params.by_index(index)
-        return self.link.mav.param_value_encode(p.name.encode("ascii"), self.params.to_wire(p.name),
-                                                p.mav_type, len(self.params), index)
-
-    def _on_param_request_list(self, msg, loop) -> None:
-        self._param_queue = deque(range(len(self.params)))  # a new request restarts the list
-
-    def _on_param_request_read(self, msg, loop) -> None:
-        """By index when param_index >= 0 (the name is then ignored), by name when it is -1."""
-        if msg.param_index >= 0:
-            if msg.param_index < len(self.params):
-                self.link.send(self._param_value(msg.param_index))
-            else:
-                self._statustext(mavlink.MAV_SEVERITY_WARNING, f"no parameter at index {msg.param_index}")
-        elif msg.param_id in self.params:
-            self.link.send(self._param_value(self.params.index(msg.param_id)))
-        else:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown parameter {msg.param_id!r}")
-
-    def _on_param_set(self, msg, loop) -> None:
-        """Validate through the ParamSet; answer PARAM_VALUE with the value now held (new when
-        accepted, unchanged when refused, plus a STATUSTEXT with the reason).  An unknown name
-        has no value to echo: it gets the STATUSTEXT only."""
-        name = msg.param_id
-        if name not in self.params:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"PARAM_SET: unknown parameter {name!r}")
-            return
-        version = self.params.version
-        try:
-            value = self.params.set(name, self.params.from_wire(name, msg.param_value), armed=loop.armed)
-        except ParamError as exc:
-            self.link.send(self._param_value(self.params.index(name)))
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, str(exc))
-            return
-        if self.params.version != version:
-            self.param_changes.append((name, value))
-        self.link.send(self._param_value(self.params.index(name)))
-
     # --- telemetry builders: each returns the messages to send (empty: no data yet) -------------
     @staticmethod
     def _elapsed_us(loop) -> int:
@@ -359,10 +299,15 @@ class GroundStation:
         return (self._elapsed_us(loop) // 1000) & 0xFFFFFFFF
 
     def _build_heartbeat(self, loop) -> list:
+        """custom_mode: the index of the flight mode in flightctl.modes.Mode; CRITICAL in failsafe."""
         armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if loop.armed else 0
         status = mavlink.MAV_STATE_ACTIVE if loop.armed else mavlink.MAV_STATE_STANDBY
+        modes = getattr(loop, "modes", None)
+        custom = 0 if modes is None else modes.mode.code
+        if modes is not None and modes.in_failsafe:
+            status = mavlink.MAV_STATE_CRITICAL
         return [self.link.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
-                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | armed, 0, status)]
+                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | armed, custom, status)]
 
     def _build_sys_status(self, loop) -> list:
         """Control functions present; enabled while armed; unhealthy if the estimates went

@@ -26,6 +26,18 @@ Dropped input never raises out of :meth:`MavLink.poll`; it is counted in ``link.
 - ``bad_signature``: with signing enabled, a packet unsigned or with a bad signature or timestamp.
 - ``wrong_sysid``: a valid message from a system id other than ``expected_sysid``.
 - ``wrong_peer``: a UDP datagram from an address other than the locked peer's (not parsed).
+
+UDP counts packets: a datagram is counted once, under the first reason found in it (a datagram of
+random bytes can hold several bad "frames"; it is still one bad packet), so a sender's count of
+bad datagrams equals the sum of these counters.  TCP, a stream, counts every bad frame.
+
+Signing (:meth:`MavLink.enable_signing`, pymavlink's implementation): unsigned, wrongly signed and
+replayed packets (timestamp not newer than the last of their stream) count as ``bad_signature``.
+pymavlink records a stream's timestamp before it checks the signature, so one forged packet with
+a far-future timestamp would lock the real sender out; a datagram that brought only rejected
+signatures therefore leaves the stream timestamps as they were.  ``load_signing_key`` (from
+:mod:`flightctl.signing`, re-exported here) reads a key file and refuses one that group or others
+may read.
 """
 from __future__ import annotations
 
@@ -52,6 +64,7 @@ _MAX_READS_PER_POLL = 4096  # bound one poll() even under a flood
 _TLOG_STAMP = struct.Struct(">Q")  # tlog: big-endian wall-clock microseconds, then the raw frame
 _SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 us units from 2015-01-01
 _TCP_SEND_TIMEOUT_S = 1.0
+_UDP_RCVBUF_BYTES = 1 << 21  # room for a burst while the process is held up (capped by rmem_max)
 
 
 class LinkError(Exception):
@@ -76,6 +89,13 @@ def _bind(sock: socket.socket, proto: str, host: str, port: int, hint: str) -> N
         raise LinkError(f"cannot bind {proto} {host}:{port}: {exc.strerror or exc}") from exc
 
 
+def _enlarge_receive_buffer(sock: socket.socket) -> None:
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF_BYTES)
+    except OSError:
+        pass  # the default buffer still works; only a long stall under a flood loses datagrams
+
+
 def _resolve(host: str) -> str:
     try:
         return socket.gethostbyname(host)
@@ -96,6 +116,7 @@ class MavLink:
                  source_system: int, source_component: int, expected_sysid: Optional[int],
                  listener: Optional[socket.socket] = None, description: str = ""):
         self._kind = kind
+        self._server = kind == _UDP and peer is None
         self._sock = sock
         self._listener = listener
         self._peer = peer
@@ -123,6 +144,7 @@ class MavLink:
         valid message (from ``expected_sysid`` if set).  No SO_REUSEADDR: a taken port fails."""
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         _bind(sock, "UDP", host, port, "a ground station may be listening there")
+        _enlarge_receive_buffer(sock)
         sock.setblocking(False)
         return cls(_UDP, sock, None, source_system, source_component, expected_sysid,
                    description=f"UDP server {host}:{sock.getsockname()[1]}")
@@ -134,6 +156,7 @@ class MavLink:
         ip = _resolve(host)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         _bind(sock, "UDP", "127.0.0.1" if ip.startswith("127.") else "0.0.0.0", 0, "no free ephemeral port")
+        _enlarge_receive_buffer(sock)
         sock.setblocking(False)
         return cls(_UDP, sock, (ip, port), source_system, source_component, expected_sysid,
                    description=f"UDP client -> {ip}:{port}")
@@ -215,6 +238,12 @@ class MavLink:
     @property
     def connected(self) -> bool:
         return self._peer is not None and self._sock is not None and not self._peer_closed
+
+    def release_peer(self) -> None:
+        """UDP server: forget the locked peer, so the next valid sender becomes the peer (a ground
+        station that went away, or an address that sent only what the owner ignores)."""
+        if self._server:
+            self._peer = None
 
     @property
     def source_system(self) -> int:
@@ -315,6 +344,7 @@ class MavLink:
 
     def _drain_udp(self, out: list[Received]) -> None:
         sock = self._sock
+        dropped = self.dropped
         for _ in range(_MAX_READS_PER_POLL):
             try:
                 data, addr = sock.recvfrom(65535)
@@ -324,14 +354,15 @@ class MavLink:
                 return
             t_ns = time.monotonic_ns()
             if self._peer is not None and addr != self._peer:
-                self.dropped["wrong_peer"] += 1
+                dropped["wrong_peer"] += 1
                 continue
             n_before = len(out)
-            self._parse(data, t_ns, out)
-            mav = self.mav
-            if mav.buf_len() > 0:  # the datagram ended inside a frame: drop it, start afresh
-                self.dropped["truncated"] += 1
+            reasons = self._parse(data, t_ns, out)
+            if self.mav.buf_len() > 0:  # the datagram ended inside a frame: drop it, start afresh
+                reasons.append("truncated")
                 self._reset_parser()
+            if reasons:
+                dropped[reasons[0]] += 1  # one datagram, one count (module docstring)
             if self._peer is None and len(out) > n_before:
                 self._peer = addr  # lock onto the first peer that sent a valid message
 
@@ -350,30 +381,38 @@ class MavLink:
             if not data:  # EOF or reset: report it on the next call, after these messages
                 self._peer_closed = True
                 return
-            self._parse(data, time.monotonic_ns(), out)
+            for reason in self._parse(data, time.monotonic_ns(), out):
+                self.dropped[reason] += 1
 
-    def _parse(self, data: bytes, t_ns: int, out: list[Received]) -> None:
+    def _parse(self, data: bytes, t_ns: int, out: list[Received]) -> list[str]:
+        """Append the valid messages of ``data`` to ``out``; return the drop reasons met, in order
+        (counting them is the caller's: per datagram for UDP, per frame for TCP)."""
+        signing = self.mav.signing
+        streams = dict(signing.stream_timestamps) if signing.secret_key is not None else None
+        n_before = len(out)
         try:
             msgs = self.mav.parse_buffer(data)
         except Exception:  # robust_parsing turns MAVError into BAD_DATA; anything else lands here
-            self.dropped["malformed"] += 1
             self._reset_parser()
-            return
+            return ["malformed"]
         if not msgs:
-            return
+            return []
+        reasons = []
         expected = self.expected_sysid
-        dropped = self.dropped
         for m in msgs:
             if isinstance(m, mavlink.MAVLink_bad_data):
-                dropped[self._classify(m.reason)] += 1
+                reasons.append(self._classify(m.reason))
             elif isinstance(m, mavlink.MAVLink_unknown):
-                dropped["unknown_msgid"] += 1
+                reasons.append("unknown_msgid")
             elif expected is not None and m.get_srcSystem() != expected:
-                dropped["wrong_sysid"] += 1
+                reasons.append("wrong_sysid")
             else:
                 if self._tlog is not None:
                     self._tlog.write(_TLOG_STAMP.pack(time.time_ns() // 1000) + m.get_msgbuf())
                 out.append((m, t_ns))
+        if streams is not None and len(out) == n_before and "bad_signature" in reasons:
+            signing.stream_timestamps = streams  # a forged timestamp must not lock the sender out
+        return reasons
 
     @staticmethod
     def _classify(reason: str) -> str:
@@ -468,3 +507,6 @@ class MavLink:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+from flightctl.signing import KEY_BYTES, load_signing_key  # noqa: E402,F401  (re-exported)

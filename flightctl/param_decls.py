@@ -8,6 +8,7 @@ from __future__ import annotations
 from flightctl.params import Param, ParamSet
 
 CHANNEL_NAMES = {"Z": "z", "PHI": "roll phi", "THE": "pitch theta", "PSI": "yaw psi"}
+AXIS_NAMES = {"X": "x (north)", "Y": "y (west)"}
 
 
 def _real(name, default, lo, hi, unit, short, long="", reboot=False):
@@ -21,6 +22,11 @@ def _int(name, default, lo, hi, unit, short, long="", reboot=False):
 def _per_channel(prefix, defaults, lo, hi, unit, what, eq):
     return [_real(f"{prefix}_{c}", d, lo, hi, unit, f"{what}, {CHANNEL_NAMES[c]} channel ({eq})")
             for c, d in zip(CHANNEL_NAMES, defaults)]
+
+
+def _per_axis(prefix, default, lo, hi, unit, what, eq):
+    return [_real(f"{prefix}_{a}", default, lo, hi, unit, f"{what}, {AXIS_NAMES[a]} axis ({eq})")
+            for a in AXIS_NAMES]
 
 
 DECLARATIONS: tuple[Param, ...] = tuple([
@@ -54,6 +60,36 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _real("GDN_KD_XY", 4.0, 0.0, 100.0, "1/s", "Horizontal velocity gain of the guidance PD"),
     _real("GDN_TILT_MAX", 0.6, 0.05, 1.2, "rad", "Largest commanded tilt (horizontal acceleration clamp)"),
     _int("GDN_FF_EN", 1, 0, 1, "-", "Reference acceleration, jerk and snap fed forward (1)"),
+    # --- TRN: beyond the paper, the same NN + DO on the translational loop (issue 7) ----------
+    _int("TRN_EN", 1, 0, 1, "-", "Translational NN + DO loop (1) or the paper's guidance PD (0)",
+         "On: x and y are a second instance of the composite-learning controller (p_ddot = v +"
+         " Delta_t + D_t, F = 0, B = I) with a command filter before the attitude loop; the GDN_"
+         " PD gains are then unused (GDN_TILT_MAX still clamps).  Off: the paper's architecture."),
+    *_per_axis("TRN_LAM1", 4.0, 0.0, 100.0, "1/s", "Filtered-error gain lambda1", "eq 17, 21"),
+    *_per_axis("TRN_LAM2", 4.0, 0.0, 1000.0, "1/s^2", "Filtered-error integral gain lambda2",
+               "eq 17, 21"),
+    *_per_axis("TRN_K1", 7.5, 0.0, 100.0, "1/s", "Sliding-surface and observer gain k1", "eq 22, 25"),
+    *_per_axis("TRN_K2", 1.0, 0.0, 1000.0, "1/s^2", "Tracking-error learning gain k2", "eq 26, 28"),
+    *_per_axis("TRN_K3", 10.0, 0.0, 1000.0, "1/s^2", "Composite (observer-error) learning gain k3",
+               "eq 26, 28"),
+    *_per_axis("TRN_K4", 8.0, 0.0, 100.0, "1/s", "Disturbance-observer gain k4 (its bandwidth)",
+               "eq 28-29"),
+    _real("TRN_GAMMA", 20.0, 0.0, 10000.0, "-", "Network learning rate Gamma (eq 26)",
+          "Gamma k2 |mu|^2 acts as an integral gain on s: about 5 times Gamma k2 for 20 units; "
+          "the composite term k3 is what keeps a fast network stable (k3 = 0 at Gamma = 20 "
+          "oscillates)."),
+    _real("TRN_SIGMA_W", 0.001, 0.0, 100.0, "-", "Sigma-modification leakage of the weights (eq 26)"),
+    _real("TRN_W_MAX", 10.0, 0.0, 1.0e6, "-", "Bound on the Frobenius norm of the network weights",
+          "Projection keeps |W| <= TRN_W_MAX; the harder_wind flight peaks near 2.4."),
+    _int("TRN_NN_EN", 1, 0, 1, "-", "Network estimate Delta_hat on (1) or off (0)"),
+    _int("TRN_DO_EN", 1, 0, 1, "-", "Disturbance observer D_hat on (1) or off (0)"),
+    _int("TRN_CL_EN", 1, 0, 1, "-", "Composite learning: the k3 s_D terms of eq 26, 28 on (1)"),
+    _int("TRN_SAT_FRZ", 1, 0, 1, "-",
+         "Freeze W, eta and the integral while the tilt clamp acts or a rotor saturates (1)"),
+    _real("TRN_FLT_BW", 20.0, 1.0, 200.0, "rad/s",
+          "Bandwidth of the critically damped command filter before the attitude loop"),
+    _int("TRN_HIDDEN", 20, 1, 200, "-", "Hidden sigmoid units of the translational ELM", reboot=True),
+    _int("TRN_SEED", 2, 0, 1000000, "-", "Seed of the translational ELM's input weights", reboot=True),
     # --- VEH: the controller's nominal vehicle model (Table 1) -----------------------------
     _real("VEH_MASS", 0.58, 0.05, 20.0, "kg", "Nominal mass m"),
     _real("VEH_IXX", 0.01, 1e-5, 10.0, "kg m^2", "Nominal roll inertia Ixx"),
@@ -69,6 +105,30 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     # --- LOOP: rates ------------------------------------------------------------------------
     _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",
           reboot=True),
+    # --- FS: failsafes, input guards and arming checks (README "Failsafes") -------------------
+    _real("FS_STATE_T", 1.0, 0.05, 30.0, "s", "No state sample for this long (wall clock): state-loss failsafe",
+          "Wall clock in every mode: in lockstep the simulated clock stops with the stream, so it cannot"
+          " time its own loss."),
+    _int("FS_STATE_ACT", 0, 0, 1, "-",
+         "State-loss action: 0 hover thrust then descend (on the ground: cut), 1 cut the motors"),
+    _real("FS_HOLD_T", 2.0, 0.0, 60.0, "s", "State loss in the air: equal hover thrusts this long, then descend"),
+    _real("FS_DESC_THR", 0.9, 0.5, 1.0, "-", "Open-loop descent thrust after FS_HOLD_T, fraction of hover"),
+    _real("FS_LOST_T", 5.0, 0.1, 600.0, "s", "No state sample for this long: vehicle lost, flightctl exits (3)"),
+    _real("FS_GCS_T", 5.0, 0.5, 300.0, "s", "No heartbeat from a connected ground station this long: GCS lost"),
+    _int("FS_GCS_ACT", 0, 0, 2, "-", "GCS-loss action: 0 none (reported), 1 hold position, 2 land"),
+    _int("FS_TERM_ACT", 0, 0, 1, "-", "On SIGINT/SIGTERM: 0 motors to zero, 1 land first (again: cut)"),
+    _real("FS_POS_JUMP", 1.0, 0.01, 1000.0, "m",
+          "Largest position step between samples beyond velocity x time; more is rejected"),
+    _real("FS_GYRO_MAX", 34.9, 1.0, 100.0, "rad/s", "Gyro range: a sample with a body rate beyond it is rejected"),
+    _real("FS_Q_TOL", 0.01, 1e-6, 0.1, "-", "Largest | |q| - 1 | of an accepted attitude quaternion"),
+    _real("FS_ARM_TILT", 0.2, 0.01, 1.0, "rad", "Arming on the ground: largest tilt (level check)"),
+    _real("FS_ARM_RATE", 0.2, 0.01, 5.0, "rad/s", "Arming on the ground: largest body rate (still check)"),
+    _real("FS_ARM_VEL", 0.3, 0.01, 5.0, "m/s", "Arming on the ground: largest speed (still check)"),
+    # --- GCS: who may command ------------------------------------------------------------------
+    _int("GCS_SYSID_ALLOW", 0, 0, 255, "-",
+         "Ground station allowed to command and set parameters: 0 any id but ours, else only it",
+         "As PX4: by default any system id but the vehicle's own (QGroundControl and MAVProxy use 255,"
+         " MAVSDK 245).  Messages from other ids are ignored and counted."),
 ])
 
 

@@ -3,7 +3,12 @@
 Builds the Simulation from sim_bridge's parameters (defaults, then ``--params FILE``, then the
 options), opens the link, runs a :class:`~sim_bridge.endpoint.VehicleEndpoint` and prints what the
 truth says about the flight.  Exit codes: 0 completed (or stopped by SIGINT/SIGTERM), 1 controller
-lost, link closed or the port taken, 2 a bad option or parameter file.
+lost, link closed or the port taken, 2 a bad option, parameter file or signing key.
+
+Both ports bind 127.0.0.1 unless ``--bind`` says otherwise.  ``--gcs PORT`` opens the simulator's
+own parameter port (sim_bridge.gcs); ``--signing-key FILE`` signs the simulator link and that port
+(MAVLink 2 signing, pymavlink's; unsigned, wrongly signed and replayed packets are dropped and
+counted as bad_signature).
 """
 from __future__ import annotations
 
@@ -14,8 +19,8 @@ import signal
 import sys
 import time
 
-from flightctl.link import LinkError, MavLink
-from flightctl.params import ParamError
+from flightctl.link import LinkError, MavLink, load_signing_key
+from flightctl.params import ParamError, ParamSet
 from flightctl.trajectory import PaperTrajectory
 
 from .endpoint import STARTS, EndpointConfig, VehicleEndpoint, initial_state
@@ -72,12 +77,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim_bridge parameter file (.params), applied before the options above")
     ap.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON to PATH")
     ap.add_argument("--log", metavar="DIR", help="record the link as a .tlog in DIR")
+    ap.add_argument("--gcs", type=int, metavar="PORT",
+                    help="the simulator's own parameter port (UDP, MAVLink parameter protocol; off by default)")
+    ap.add_argument("--bind", default=HOST, metavar="ADDR", help=f"address both ports bind (default {HOST})")
+    ap.add_argument("--signing-key", metavar="FILE",
+                    help="MAVLink 2 signing on the simulator link and the parameter port (32 bytes or 64 hex "
+                         "digits, readable by the owner only)")
     ap.add_argument("--quiet", action="store_true", help="no progress or status lines on stderr")
     return ap
 
 
 def sim_params_from_args(args) -> dict:
     """Defaults, then the file, then the options; ParamError (file:line) on any bad value."""
+    return sim_param_set_from_args(args).as_dict()
+
+
+def sim_param_set_from_args(args) -> ParamSet:
     ps = default_sim_params()
     if args.params:
         ps.load(args.params)
@@ -91,14 +106,15 @@ def sim_params_from_args(args) -> dict:
     if args.frame is not None:
         overrides["SIM_FRAME"] = FRAME_CODES[args.frame]
     ps.update(overrides)
-    return ps.as_dict()
+    return ps
 
 
 def open_link(args) -> MavLink:
     kw = dict(expected_sysid=CONTROLLER_SYSID, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
+    host = getattr(args, "bind", HOST)
     if args.tcp is not None:
-        return MavLink.tcp_server(args.tcp, HOST, **kw)
-    return MavLink.udp_server(DEFAULT_UDP_PORT if args.udp is None else args.udp, HOST, **kw)
+        return MavLink.tcp_server(args.tcp, host, **kw)
+    return MavLink.udp_server(DEFAULT_UDP_PORT if args.udp is None else args.udp, host, **kw)
 
 
 def format_summary(s: dict) -> str:
@@ -118,6 +134,10 @@ def format_summary(s: dict) -> str:
     rows.append(("commands", ", ".join(f"{k} {v}" for k, v in s["commands"].items())))
     dropped = {k: v for k, v in s["dropped_packets"].items() if v}
     rows.append(("dropped packets", ", ".join(f"{k} {v}" for k, v in dropped.items()) or "none"))
+    losses = s["command_loss"]["events"]
+    if losses:
+        rows.append(("command loss", "; ".join(f"motors to zero {e['after_s']:.3f} s after the last command "
+                                               f"(t = {e['sim_time_s']:.3f} s)" for e in losses)))
     width = max(len(name) for name, _ in rows)
     return "\n".join([f"{PROG} summary"] + [f"  {name:<{width}}  {value}" for name, value in rows])
 
@@ -139,33 +159,51 @@ def main(argv=None) -> int:
         say("error: --duration, --timeout and --rate must be positive")
         return 2
     try:
-        params = sim_params_from_args(args)
+        param_set = sim_param_set_from_args(args)
+        params = param_set.as_dict()
         divider = control_divider(float(params["SIM_RATE_HZ"]), rate)
-    except (ParamError, ValueError) as exc:
+        key = load_signing_key(args.signing_key) if args.signing_key else None
+    except (ParamError, ValueError, LinkError) as exc:
         say(f"error: {exc}")
         return 2
     sim = Simulation(params, initial_state(args.start, PaperTrajectory()))
+    gcs = None
     try:
         link = open_link(args)
+        if args.gcs:
+            from .gcs import SimParamPort
+            gcs = SimParamPort(MavLink.udp_server(args.gcs, args.bind, source_system=SYSTEM_ID,
+                                                  source_component=COMPONENT_ID), param_set)
     except LinkError as exc:  # PortInUseError included: we never share a port
         say(f"error: {exc}")
+        if gcs is None and "link" in locals():
+            link.close()
         return 1
+    if key is not None:
+        link.enable_signing(key, link_id=2)
+        if gcs is not None:
+            gcs.link.enable_signing(key, link_id=3)
     try:
         if args.log:
             os.makedirs(args.log, exist_ok=True)
             path = os.path.join(args.log, time.strftime(f"{PROG}-%Y%m%d-%H%M%S.tlog"))
             link.open_tlog(path)
             info(f"logging the link to {path}")
-        config = EndpointConfig(rate, divider, args.duration, args.lockstep, args.timeout)
-        endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info)
+        config = EndpointConfig(rate, divider, args.duration, args.lockstep, args.timeout,
+                                float(params["SIM_CMD_LOSS_T"]))
+        endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info, gcs=gcs)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda signum, frame: endpoint.request_stop("interrupted"))
         host, port = link.local_address
         info(f"{'TCP' if args.tcp is not None else 'UDP'} {host}:{port}, start {args.start}, "
              f"wind {sim.wind_name}, waiting for a controller (system {CONTROLLER_SYSID})")
+        if gcs is not None:
+            info(f"parameter port UDP {args.bind}:{gcs.link.local_address[1]}")
         end = endpoint.run()
     finally:
         link.close()
+        if gcs is not None:
+            gcs.close()
     summary = endpoint.summary(end)
     print(format_summary(summary), flush=True)
     if args.summary_json:

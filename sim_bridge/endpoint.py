@@ -2,14 +2,23 @@
 
 :class:`VehicleEndpoint` owns the clock (lockstep or real time), turns each state sample into
 messages, applies HIL_ACTUATOR_CONTROLS and scores the flight against the truth.  The message
-builders below are small functions of the state; every frame and unit conversion goes through
-:mod:`flightctl.frames`.  The physics stays in :class:`~sim_bridge.simulation.Simulation`.
+builders are small functions of the state in :mod:`sim_bridge.sim_messages`; every frame and unit
+conversion goes through :mod:`flightctl.frames`.  The physics stays in
+:class:`~sim_bridge.simulation.Simulation`.
 
 One sample, sent in this order (HIL_SENSOR closes it, as PX4's lockstep uses it as the tick):
 ``HEARTBEAT`` (when due, 1 Hz), ``HIL_STATE_QUATERNION`` (plant truth), ``ODOMETRY`` (what the
 sensors measure: the state the in-process runner's controller sees), ``HIL_GPS`` (10 Hz, measured),
 ``HIL_SENSOR`` (accelerometer from the true specific force, gyro and magnetometer from the measured
 rates and attitude, barometer from the measured height).  time_usec is the sample's simulated time.
+
+Failsafe (SIM_CMD_LOSS_T, wall clock): with no usable HIL_ACTUATOR_CONTROLS for that long after
+the first one, the motors go to zero and the loss is reported (log, summary ``command_loss``,
+STATUSTEXT on the parameter port when it is on).  Real time keeps stepping with the motors at
+zero; lockstep, which steps only on a command, holds zero as the command.  A command that
+arrives later is applied again.  ``--timeout`` later still ends the run (controller lost).
+Lockstep re-sends the sample it waits for every LOCKSTEP_RESEND_S (sample 0 every
+RESEND_INTERVAL_S), so one lost datagram delays a lockstep run instead of stalling it.
 
 Scoring: at every simulated sample that has a target, the error is the true position at the sample
 minus the latest POSITION_TARGET_LOCAL_NED received (a controller sends the target before the
@@ -22,34 +31,22 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from flightctl.constants import GRAVITY_MPS2
-from flightctl.frames import (EARTH_FIELD_NED_GAUSS, course_over_ground_cdeg, ground_speed_cmps,
-                              isa_pressure_altitude_m, isa_pressure_hpa, isa_temperature_degc,
-                              mag_body_frd_gauss, mps_to_cmps, ned_to_body_frd, ned_to_geodetic,
-                              ned_to_global_int, quat_nwu_to_ned, rates_flu_to_frd, vec_flu_to_frd,
-                              vec_mps2_to_mg, vec_mps_to_cmps, vec_ned_to_nwu, vec_nwu_to_ned)
+from flightctl.frames import vec_ned_to_nwu
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import RollingPercentiles
-from flightctl.rotations import mat_t_vec, quat_to_matrix
 
 from .physics.plant import trim_state
+from .sim_messages import ARMED, decode_controls, heartbeat_msg, sample_messages  # noqa: F401
 from .simulation import Simulation, trim_on_reference
 
 RESEND_INTERVAL_S = 0.05     # sample 0 is re-sent this often until the first command
+LOCKSTEP_RESEND_S = 0.5      # later samples this often while their command is awaited
 POLL_S = 0.05                # longest select() wait: stop requests and timeouts are seen this fast
 SLIP_LIMIT_S = 0.05          # real time: further behind the schedule than this, re-base it
 HEARTBEAT_PERIOD_US = 1_000_000
 GPS_PERIOD_US = 100_000
 PROGRESS_PERIOD_US = 5_000_000
 
-SENSOR_FIELDS = (mavlink.HIL_SENSOR_UPDATED_XACC | mavlink.HIL_SENSOR_UPDATED_YACC
-                 | mavlink.HIL_SENSOR_UPDATED_ZACC | mavlink.HIL_SENSOR_UPDATED_XGYRO
-                 | mavlink.HIL_SENSOR_UPDATED_YGYRO | mavlink.HIL_SENSOR_UPDATED_ZGYRO
-                 | mavlink.HIL_SENSOR_UPDATED_XMAG | mavlink.HIL_SENSOR_UPDATED_YMAG
-                 | mavlink.HIL_SENSOR_UPDATED_ZMAG | mavlink.HIL_SENSOR_UPDATED_ABS_PRESSURE
-                 | mavlink.HIL_SENSOR_UPDATED_PRESSURE_ALT | mavlink.HIL_SENSOR_UPDATED_TEMPERATURE)
-UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN first element = covariance unknown
-ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _ID_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _ID_TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 _POSITION_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
@@ -68,92 +65,6 @@ def initial_state(start: str, trajectory) -> list[float]:
     raise ValueError(f"start must be one of {STARTS}, not {start!r}")
 
 
-# ---- messages: state in, pymavlink message out ---------------------------------------------
-
-def heartbeat_msg(mav):
-    """We are a simulator component (1/200), not an autopilot."""
-    return mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                mavlink.MAV_STATE_ACTIVE)
-
-
-def hil_sensor_msg(mav, time_us: int, specific_force_flu_mps2, rates_flu_radps, q_body_to_ned,
-                   position_ned_m):
-    acc = vec_flu_to_frd(specific_force_flu_mps2)
-    gyro = rates_flu_to_frd(rates_flu_radps)
-    mag = mag_body_frd_gauss(q_body_to_ned, EARTH_FIELD_NED_GAUSS)
-    alt_amsl_m = ned_to_geodetic(position_ned_m)[2]
-    pressure_hpa = isa_pressure_hpa(alt_amsl_m)
-    return mav.hil_sensor_encode(time_us, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2],
-                                 mag[0], mag[1], mag[2], pressure_hpa, 0.0,
-                                 isa_pressure_altitude_m(pressure_hpa), isa_temperature_degc(alt_amsl_m),
-                                 SENSOR_FIELDS, 0)
-
-
-def hil_state_quaternion_msg(mav, time_us: int, plant, wind_nwu_mps, specific_force_flu_mps2):
-    """Ground truth in PX4's units.  Accelerations: body-FRD kinematic acceleration (gravity not
-    included), as Gazebo's accel_true_b, scaled to mG as MAVLink defines the field."""
-    q_ned = quat_nwu_to_ned(plant.quaternion)
-    rates = rates_flu_to_frd(plant.rates)
-    velocity_nwu = plant.velocity
-    lat, lon, alt_mm = ned_to_global_int(vec_nwu_to_ned(plant.position))
-    v_cmps = vec_mps_to_cmps(vec_nwu_to_ned(velocity_nwu))
-    airspeed_cmps = max(0, mps_to_cmps(math.dist(velocity_nwu, wind_nwu_mps)))
-    gravity_flu = mat_t_vec(quat_to_matrix(plant.quaternion), (0.0, 0.0, GRAVITY_MPS2))
-    accel_flu = tuple(f - g for f, g in zip(specific_force_flu_mps2, gravity_flu))
-    acc_mg = vec_mps2_to_mg(vec_flu_to_frd(accel_flu))
-    return mav.hil_state_quaternion_encode(time_us, q_ned, rates[0], rates[1], rates[2], lat, lon, alt_mm,
-                                           v_cmps[0], v_cmps[1], v_cmps[2], airspeed_cmps, airspeed_cmps,
-                                           acc_mg[0], acc_mg[1], acc_mg[2])
-
-
-def odometry_msg(mav, time_us: int, position_ned_m, velocity_ned_mps, q_body_to_ned, rates_frd_radps):
-    """Position and attitude in LOCAL_NED, velocity and rates in the child frame BODY_FRD."""
-    v_frd = ned_to_body_frd(q_body_to_ned, velocity_ned_mps)
-    return mav.odometry_encode(time_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                               position_ned_m[0], position_ned_m[1], position_ned_m[2], q_body_to_ned,
-                               v_frd[0], v_frd[1], v_frd[2],
-                               rates_frd_radps[0], rates_frd_radps[1], rates_frd_radps[2],
-                               UNKNOWN_COVARIANCE, UNKNOWN_COVARIANCE, 0,
-                               mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100)
-
-
-def hil_gps_msg(mav, time_us: int, position_ned_m, velocity_ned_mps):
-    lat, lon, alt_mm = ned_to_global_int(position_ned_m)
-    v = vec_mps_to_cmps(velocity_ned_mps)
-    return mav.hil_gps_encode(time_us, 3, lat, lon, alt_mm, 100, 100, ground_speed_cmps(velocity_ned_mps),
-                              v[0], v[1], v[2], course_over_ground_cdeg(velocity_ned_mps), 10, 0, 0)
-
-
-def sample_messages(mav, time_us: int, sim: Simulation, with_gps: bool) -> list:
-    """Every message of one state sample, in sending order (draws the sensor noise once)."""
-    position, velocity, q, rates = sim.measure()
-    position_ned = vec_nwu_to_ned(position)
-    velocity_ned = vec_nwu_to_ned(velocity)
-    q_ned = quat_nwu_to_ned(q)
-    specific_force = sim.plant.specific_force_body(sim.wind_now)
-    msgs = [hil_state_quaternion_msg(mav, time_us, sim.plant, sim.wind_now, specific_force),
-            odometry_msg(mav, time_us, position_ned, velocity_ned, q_ned, rates_flu_to_frd(rates))]
-    if with_gps:
-        msgs.append(hil_gps_msg(mav, time_us, position_ned, velocity_ned))
-    msgs.append(hil_sensor_msg(mav, time_us, specific_force, rates, q_ned, position_ned))
-    return msgs
-
-
-def decode_controls(msg) -> tuple[list[float], bool, bool]:
-    """(rotor commands in wire order, invalid, saturated).  Non-finite -> 0, outside [0, 1] ->
-    clipped (both invalid); disarmed -> all 0.  Saturated: armed with a rotor at 0 or 1."""
-    out, invalid = [], False
-    for u in msg.controls[:4]:
-        if not math.isfinite(u):
-            u, invalid = 0.0, True
-        elif u < 0.0 or u > 1.0:
-            u, invalid = min(max(u, 0.0), 1.0), True
-        out.append(u)
-    if not msg.mode & ARMED:
-        return [0.0] * 4, invalid, False
-    return out, invalid, any(u <= 0.0 or u >= 1.0 for u in out)
-
-
 # ---- the endpoint ------------------------------------------------------------------------------
 
 @dataclass
@@ -163,6 +74,7 @@ class EndpointConfig:
     duration_s: float
     lockstep: bool
     timeout_s: float = 5.0    # wall seconds without a command: controller lost
+    cmd_loss_s: float = 0.5   # wall seconds without a command: motors to zero (SIM_CMD_LOSS_T)
 
 
 class VehicleEndpoint:
@@ -171,8 +83,8 @@ class VehicleEndpoint:
 
     def __init__(self, link: MavLink, sim: Simulation, config: EndpointConfig,
                  log: Optional[Callable[[str], None]] = None,
-                 progress: Optional[Callable[[str], None]] = None):
-        self.link, self.sim, self.config = link, sim, config
+                 progress: Optional[Callable[[str], None]] = None, gcs=None):
+        self.link, self.sim, self.config, self.gcs = link, sim, config, gcs
         self.roundtrip_us = RollingPercentiles()  # sample sent -> its command received
         self._sent_ns: int | None = None
         self._sent_sample_us = -1
@@ -192,6 +104,10 @@ class VehicleEndpoint:
         self._latest = None               # real time: newest decoded command
         self._latest_us = -1
         self._fresh = False
+        self._commanded = False           # a first command arrived (the loss watchdog is armed)
+        self._motors_cut = False
+        self.command_losses: list[dict] = []
+        self.resent_samples = 0
         self.missed_deadlines = self.schedule_slips = 0
         # scoring
         self._target_nwu = None
@@ -242,7 +158,11 @@ class VehicleEndpoint:
         while True:
             if self._stop:
                 return self._stop
-            self._dispatch(link.poll(POLL_S))
+            timeout = POLL_S
+            if self._commanded and not self._motors_cut:  # wake in time for the command-loss watchdog
+                timeout = min(timeout, max(self._last_command_wall + self.config.cmd_loss_s - time.monotonic(), 0.001))
+            self._dispatch(link.poll(timeout))
+            self._service()
             if self._pending is not None:
                 command, self._pending = self._pending, None
                 self._advance(command)
@@ -250,11 +170,13 @@ class VehicleEndpoint:
                     return "completed"
                 continue
             now = time.monotonic()
-            if self.k == 0 and now - self._last_send_wall >= RESEND_INTERVAL_S:
+            if now - self._last_send_wall >= (RESEND_INTERVAL_S if self.k == 0 else LOCKSTEP_RESEND_S):
+                self.resent_samples += self.k > 0
                 self._send_sample()
                 if now - self._last_heartbeat_wall >= 1.0:
                     link.send(heartbeat_msg(link.mav))
                     self._last_heartbeat_wall = now
+            self._check_command_loss(now)
             if now - self._last_command_wall > self.config.timeout_s:
                 return self._lost()
 
@@ -268,7 +190,9 @@ class VehicleEndpoint:
             now = time.monotonic()
             if now < next_tick:
                 self._dispatch(link.poll(min(next_tick - now, POLL_S)))
+                self._service()
                 continue
+            self._check_command_loss(now)
             if now - next_tick > SLIP_LIMIT_S:  # the process was held up: do not race to catch up
                 self.schedule_slips += 1
                 next_tick = now
@@ -288,7 +212,51 @@ class VehicleEndpoint:
             if now - self._last_command_wall > self.config.timeout_s:
                 return self._lost()
 
+    def _check_command_loss(self, now: float, force: bool = False) -> None:
+        """SIM_CMD_LOSS_T: no usable command for that long after the first one -> motors to zero."""
+        if not self._commanded or self._motors_cut:
+            return
+        gap = now - self._last_command_wall
+        if gap > self.config.cmd_loss_s or force:
+            self._motors_cut = True
+            zero = ([0.0] * 4, False, False)
+            if self._latest is not None:
+                self._latest = zero  # real time steps on with this
+            self.command_losses.append({"sim_time_s": self.sample_us(self.k) * 1e-6, "after_s": gap, "resumed_after_s": None})
+            self._report(f"no actuator command for {gap:.3f} s (SIM_CMD_LOSS_T {self.config.cmd_loss_s:g} s): "
+                         f"motors to zero at t = {self.sample_us(self.k) * 1e-6:.3f} s")
+
+    def _report(self, text: str) -> None:
+        self._log(text)
+        if self.gcs is not None:
+            self.gcs.statustext(mavlink.MAV_SEVERITY_CRITICAL, text)
+
+    def _service(self) -> None:
+        """The parameter port, between steps; accepted changes are applied here (a step boundary)."""
+        if self.gcs is None:
+            return
+        self.gcs.service()
+        if self.gcs.param_changes:
+            changes, self.gcs.param_changes = self.gcs.param_changes, []
+            self.apply_params(self.gcs.params.as_dict())
+            self._log(f"parameters set over the ground-station port: {changes}")
+
+    def apply_params(self, params) -> None:
+        """Rebuild the simulator's models from ``params`` around the current true state: the plant
+        (state, time, rotor speeds, touchdown) carries on; wind, noise and the sensor model restart
+        from their seeds at the current time."""
+        old = self.sim
+        fresh = Simulation(params, initial_state=old.plant.state)
+        fresh.plant = old.plant
+        fresh.plant.vehicle = fresh.vehicle
+        fresh.plant.aero_on = bool(int(params["SIM_AERO_EN"]))
+        fresh.wind_now = old.wind_now
+        self.sim = fresh
+        self.config.cmd_loss_s = float(params["SIM_CMD_LOSS_T"])
+
     def _lost(self) -> str:
+        if self._commanded and not self._motors_cut:
+            self._check_command_loss(time.monotonic(), force=True)  # zero and report, whatever SIM_CMD_LOSS_T is
         ignored = f"; ignored: {self.stale} stale, {self.future} future" if self.stale or self.future else ""
         self._log(f"controller lost: no usable HIL_ACTUATOR_CONTROLS for {self.config.timeout_s:g} s "
                   f"(waiting for the command of sample {self.k}, time_usec {self.sample_us(self.k)}"
@@ -332,7 +300,13 @@ class VehicleEndpoint:
         self._fresh = True
 
     def _decode(self, msg):
-        self._last_command_wall = time.monotonic()
+        now = time.monotonic()
+        if self._motors_cut:
+            self._motors_cut = False
+            self.command_losses[-1]["resumed_after_s"] = now - self._last_command_wall
+            self._log(f"actuator commands back after {now - self._last_command_wall:.3f} s")
+        self._commanded = True
+        self._last_command_wall = now
         decoded = decode_controls(msg)
         self.invalid += decoded[1]
         return decoded
@@ -400,5 +374,8 @@ class VehicleEndpoint:
             "targets_received": self.targets,
             "dropped_packets": dict(self.link.dropped),
             "send_failures": self.link.send_failures,
+            "command_loss": {"events": list(self.command_losses), "motors_cut": self._motors_cut},
+            "resent_samples": self.resent_samples,
+            "gcs": None if self.gcs is None else self.gcs.counters(),
             "roundtrip_us": self.roundtrip_us.summary(),
         }

@@ -62,6 +62,11 @@ DECLARATIONS: tuple[Param, ...] = (
     _int("SIM_SEED", 0, 0, 1000000, "-", "Seed of every random process of the simulator"),
     # rates
     _real("SIM_RATE_HZ", 1000.0, 100.0, 10000.0, "Hz", "Physics rate (fixed-step RK4)", reboot=True),
+    # failsafe
+    _real("SIM_CMD_LOSS_T", 0.5, 0.01, 60.0, "s",
+          "No actuator command for this long (wall clock): motors to zero, reported",
+          "Real time keeps stepping with the motors at zero; lockstep (which steps only on a command)"
+          " holds zero as the command and reports it.  A command that arrives later is applied."),
 )
 
 

@@ -57,16 +57,22 @@ def validated(values, param_set) -> dict:
 
 def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float | None = None,
                duration: float | None = None, record: bool = False, start: str = "air",
-               progress=None) -> FlightResult:
+               progress=None, wind_options: dict | None = None,
+               initial_offset=None) -> FlightResult:
     """Fly ``trajectory`` with the controller of ``controller_params`` on the simulator of
-    ``sim_params`` and score it (eq 36 RMSE of position and of xi over the flight)."""
+    ``sim_params`` and score it (eq 36 RMSE of position and of xi over the flight).
+
+    ``wind_options`` go to the wind model of ``SIM_WIND`` (:func:`sim_bridge.wind.make_wind`);
+    ``initial_offset`` (m, NWU) is added to the trim start's position (airborne start only)."""
     controller_params = validated(controller_params, default_params())
     sim_params = validated(sim_params, default_sim_params())
     if start not in ("air", "ground"):
         raise ValueError(f"start must be 'air' or 'ground', not {start!r}")
     rate = float(control_rate_hz or controller_params["LOOP_RATE_HZ"])
     initial = trim_on_reference(trajectory.sample(0.0)) if start == "air" else None
-    sim = Simulation(sim_params, initial_state=initial)
+    if initial_offset is not None and initial is not None:
+        initial[0:3] = [p + float(d) for p, d in zip(initial[0:3], initial_offset, strict=True)]
+    sim = Simulation(sim_params, initial_state=initial, wind_options=wind_options)
     divider = control_divider(1.0 / sim.dt, rate)
     dt = divider * sim.dt
     controller = QuadController(controller_params, trajectory)

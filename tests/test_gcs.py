@@ -330,7 +330,7 @@ def test_own_system_id_and_wrong_targets_are_ignored(h):
     h.send(h.gcs.mav.command_long_encode(7, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     h.send(h.gcs.mav.param_request_list_encode(1, 42))
     assert h.pump(0.3) == []  # no GCS yet: nothing was for us
-    assert h.gs.ignored == {"own_sysid": 1, "wrong_target": 2}
+    assert h.gs.ignored == {"own_sysid": 1, "not_allowed": 0, "wrong_target": 2}
     assert h.loop.requests == [] and h.gs.gcs_system is None
     h.hello()
     assert h.gs.gcs_system == GCS_SYS

@@ -414,5 +414,82 @@ def test_sigterm_finishes_cleanly_with_a_summary(tmp_path):
         out, _ = sim.output()
         s = sim.summary()
         ctl.link.close()
-    assert s["end"] == "interrupted" and s["steps"] >= 50
+    # the 50th answer may still be in flight when the signal lands: it may or may not be stepped
+    assert s["end"] == "interrupted" and s["steps"] >= 49
     assert "sim_bridge summary" in out
+
+
+# ---- the simulator's own parameter port ------------------------------------------------------
+
+def test_parameter_port_lists_reads_and_sets_the_simulators_parameters_live(tmp_path):
+    """sim_bridge --gcs PORT: the MAVLink parameter protocol for SIM_ parameters, as system 1
+    component 200.  A set value takes effect at the next step (half the mass: the same hover
+    commands give twice the specific force); a restart-only parameter is refused, unchanged."""
+    from sim_bridge.param_decls import default_sim_params
+    declared = default_sim_params()
+    port, gcs_port = free_port(), free_port()
+    with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--duration", "1000", "--quiet",
+                    "--gcs", str(gcs_port)) as sim:
+        ctl = udp_controller(port)
+        ctl.connect()
+        gcs = MavLink.udp_client("127.0.0.1", gcs_port, source_system=255, source_component=190)
+        inbox = []
+
+        def pump_until(predicate, timeout=WAIT_S):
+            deadline = time.monotonic() + timeout
+            while not predicate():
+                assert time.monotonic() < deadline and sim.proc.poll() is None
+                ctl.pump(0.01, hover)
+                inbox.extend(m for m, _ in gcs.poll(0.0))
+
+        def params():
+            return [m for m in inbox if m.get_type() == "PARAM_VALUE"]
+
+        gcs.send(gcs.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4))
+        gcs.send(gcs.mav.param_request_list_encode(1, 200))
+        pump_until(lambda: len(params()) >= len(declared))
+        listed = params()
+        assert sorted(m.param_id for m in listed) == sorted(declared.names())
+        assert {m.param_count for m in listed} == {len(declared)}
+        hb = next(m for m in inbox if m.get_type() == "HEARTBEAT")
+        assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 200)
+        inbox.clear()
+        gcs.send(gcs.mav.param_set_encode(1, 200, b"SIM_RATE_HZ", 500.0, mavlink.MAV_PARAM_TYPE_REAL32))
+        pump_until(lambda: params() and any(m.get_type() == "STATUSTEXT" for m in inbox))
+        assert params()[0].param_value == 1000.0  # refused: unchanged
+        inbox.clear()
+        gcs.send(gcs.mav.param_set_encode(1, 200, b"SIM_MASS", 0.29, mavlink.MAV_PARAM_TYPE_REAL32))
+        pump_until(lambda: params())
+        assert params()[0].param_value == pytest.approx(0.29)
+        set_at = len(ctl.of_type("HIL_SENSOR"))
+        pump_until(lambda: len(ctl.of_type("HIL_SENSOR")) > set_at + 10)
+        before = [m.zacc for m in ctl.of_type("HIL_SENSOR")[set_at - 10:set_at - 2]]
+        after = [m.zacc for m in ctl.of_type("HIL_SENSOR")[set_at + 3:]]
+        assert all(z == pytest.approx(-9.81, abs=0.3) for z in before)
+        assert all(z == pytest.approx(-19.62, abs=0.6) for z in after)
+        gcs.close()
+        ctl.link.close()
+
+
+def test_lockstep_resends_the_awaited_sample_so_a_lost_answer_only_delays(tmp_path):
+    """The controller leaves sample 10 unanswered (as if its answer were lost): sim_bridge sends it
+    again after LOCKSTEP_RESEND_S, the re-send is answered, and the run completes."""
+    n = 20
+    port = free_port()
+    with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--duration", str(n / RATE_HZ), "--quiet") as sim:
+        ctl = udp_controller(port)
+        ctl.connect()
+        deadline = time.monotonic() + WAIT_S
+        with contextlib.suppress(LinkClosedError):
+            while sim.proc.poll() is None:
+                assert time.monotonic() < deadline
+                ctl.pump(0.02)  # read only
+                copies = [m for m in ctl.of_type("HIL_SENSOR") if m.time_usec == 10 * PERIOD_US]
+                if len(copies) == 1 and ctl.latest["HIL_SENSOR"].time_usec == 10 * PERIOD_US:
+                    continue  # the first copy of sample 10 goes unanswered
+                ctl.pump(0.0, hover)
+        assert sim.wait() == 0
+        s = sim.summary()
+        ctl.link.close()
+    assert s["end"] == "completed" and s["steps"] == n and s["resent_samples"] >= 1
+    assert [m.time_usec for m in ctl.of_type("HIL_SENSOR")].count(10 * PERIOD_US) >= 2

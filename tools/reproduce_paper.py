@@ -3,8 +3,20 @@
 
 Flies the paper's scenario (eq 34-35 with the landing) in the conditions ideal, wind (eq 37) and
 wind + noise (averaged over seeds), and the ablation variants over ideal, wind, wind_noise,
-mismatch and strong_wind (DESIGN.md section 3).  Prints a table, optionally writes JSON and PNG
-figures.  Runs are independent and seeded, spread over worker processes.
+mismatch, strong_wind and harder_wind (DESIGN.md section 3).  Prints tables, optionally writes
+JSON and PNG figures.  Runs are independent and seeded, spread over worker processes.
+
+Variants are parameter overrides (flightctl.control.quad.VARIANTS) on top of --params, which is
+params/paper.params by default, i.e. the paper's architecture (TRN_EN = 0: horizontal PD
+guidance):
+  full, nn_off, do_off, k3_off, pid, pd   the paper's architecture, inner-loop parts switched off
+  trans       TRN_EN = 1: x, y flown by the translational NN + DO loop and its command filter,
+              with the TRN_ gains of the parameter file (paper.params holds their declared
+              defaults, our tuning), so trans on paper.params is exactly params/default.params
+  trans_pid   the same loop, gains and filter with its NN and DO off (a PID on position)
+  stiff_pid   the same loop without NN and DO, stiffer: a = a_ref - 18 e_dot - 81 e - 108 int(e)
+The default run is complete (9 variants x 6 conditions, 5 noise seeds: 90 flights, about 7
+minutes on 2 cores); --quick flies only full, trans, trans_pid and stiff_pid (40 flights).
 """
 from __future__ import annotations
 
@@ -30,8 +42,14 @@ from sim_bridge.runner import run_flight  # noqa: E402
 from sim_bridge.scenarios import CONDITIONS, PAPER_TABLE3, apply_condition, is_noisy  # noqa: E402
 
 MAIN_CONDITIONS = ("ideal", "wind", "wind_noise")
-ABLATION_CONDITIONS = ("ideal", "wind", "wind_noise", "mismatch", "strong_wind")
+ABLATION_CONDITIONS = ("ideal", "wind", "wind_noise", "mismatch", "strong_wind", "harder_wind")
+QUICK_VARIANTS = ("full", "trans", "trans_pid", "stiff_pid")
 FIGURE_RUNS = {("full", "ideal", 0), ("full", "wind", 0), ("full", "wind_noise", 1)}
+# the strong-wind comparison of the architectures (issue 7): position error over time
+COMPARISON_CONDITION = "strong_wind"
+COMPARISON_LABELS = {"full": "paper's architecture (full)", "trans": "trans (ours)",
+                     "trans_pid": "trans_pid", "stiff_pid": "stiff_pid"}
+COMPARISON_RUNS = {(v, COMPARISON_CONDITION, 0) for v in COMPARISON_LABELS}
 
 
 def fly(task):
@@ -57,12 +75,14 @@ def aggregate(summaries: list[dict], seeds: list[int]) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params", default=str(ROOT / "params/paper.params"), help="flightctl parameter file")
     ap.add_argument("--sim-params", default=str(ROOT / "params/sim_paper.params"), help="sim_bridge parameter file")
     ap.add_argument("--seeds", type=int, default=5, help="noise seeds per noisy condition (default 5)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated ablation variants")
+    ap.add_argument("--quick", action="store_true",
+                    help=f"only the variants {', '.join(QUICK_VARIANTS)} (overrides --variants)")
     ap.add_argument("--conditions", default=",".join(ABLATION_CONDITIONS), help="comma-separated conditions")
     ap.add_argument("--duration", type=float, default=None, help="flight length in s (default: the paper's 50 s)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
@@ -77,7 +97,7 @@ def main(argv=None) -> int:
     except (ParamError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    variants = [v for v in args.variants.split(",") if v]
+    variants = list(QUICK_VARIANTS) if args.quick else [v for v in args.variants.split(",") if v]
     conditions = [c for c in args.conditions.split(",") if c]
     for name, known in (("variant", VARIANTS), ("condition", CONDITIONS)):
         for item in (variants if name == "variant" else conditions):
@@ -98,7 +118,7 @@ def main(argv=None) -> int:
             if variant != "full" and condition not in args.conditions.split(","):
                 continue
             for seed in (range(1, args.seeds + 1) if is_noisy(condition) else [0]):
-                record = bool(args.figures) and (variant, condition, seed) in FIGURE_RUNS
+                record = bool(args.figures) and (variant, condition, seed) in FIGURE_RUNS | COMPARISON_RUNS
                 tasks.append((variant, condition, seed, ctrl, sim, args.duration, record))
 
     start = time.perf_counter()
@@ -110,7 +130,7 @@ def main(argv=None) -> int:
             results[key] = summary
             if record is not None:
                 records[key] = record
-            print(f"[{done:3d}/{len(tasks)}] {key[0]:>7s} {key[1]:<12s} seed {key[2]}: "
+            print(f"[{done:3d}/{len(tasks)}] {key[0]:>9s} {key[1]:<12s} seed {key[2]}: "
                   f"position RMSE {summary['rmse_position']:.5f} m  ({time.perf_counter() - start:5.1f} s)",
                   file=sys.stderr, flush=True)
 
@@ -147,16 +167,27 @@ def print_report(report: dict) -> None:
               f"{100 * e['saturation_fraction']:>9.3f}%")
     conditions = list(next(iter(report["ablation"].values())).keys())
     print("\nAblation: position RMSE [m] / xi RMSE (noise entries are seed means)")
-    print(f"{'variant':<8}" + "".join(f"{c:>24}" for c in conditions))
+    print(f"{'variant':<10}" + "".join(f"{c:>24}" for c in conditions))
     for v, row in report["ablation"].items():
         cells = "".join(f"{row[c]['rmse_position']:>11.5f} / {row[c]['rmse_xi']:.2e}" if c in row else f"{'-':>24}"
                         for c in conditions)
-        print(f"{v:<8}{cells}")
+        print(f"{v:<10}{cells}")
+    print("\nRotor saturation [% of control steps] (* = a flight diverged)")
+    print(f"{'variant':<10}" + "".join(f"{c:>13}" for c in conditions))
+    for v, row in report["ablation"].items():
+        cells = "".join((f"{100 * row[c]['saturation_fraction']:>12.3f}" + ("*" if row[c]["diverged"] else " "))
+                        if c in row else f"{'-':>13}" for c in conditions)
+        print(f"{v:<10}{cells}")
     print(f"\nwall time {report['wall_time_s']:.1f} s")
 
 
 def write_figures(out: Path, records: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    comparison = {label: records[(v, COMPARISON_CONDITION, 0)] for v, label in COMPARISON_LABELS.items()
+                  if (v, COMPARISON_CONDITION, 0) in records}
+    if len(comparison) > 1:
+        comparison_figure(comparison, out / f"{COMPARISON_CONDITION}_variants.png")
+    records = {k: r for k, r in records.items() if k in FIGURE_RUNS}
     names = {("full", "ideal", 0): "ideal", ("full", "wind", 0): "wind", ("full", "wind_noise", 1): "wind_noise"}
     for key, rec in records.items():
         label = names[key]
@@ -167,6 +198,31 @@ def write_figures(out: Path, records: dict) -> None:
         plots.disturbance_estimate(rec, out / f"disturbance_{label}.png", f"Disturbance estimate ({nice})")
     plots.tracking_errors({names[k]: r for k, r in records.items()}, out / "errors.png", "Tracking errors")
     print(f"wrote figures to {out}", file=sys.stderr)
+
+
+def comparison_figure(records: dict, path: Path) -> None:
+    """Position error over time per variant in the comparison condition: all of them on a log
+    scale, and the translational-loop variants on a linear scale in mm."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    for i, (label, rec) in enumerate(records.items()):
+        t = rec["t"][:, 0]
+        error = np.linalg.norm(rec["position"] - rec["position_ref"], axis=1)
+        axes[0].semilogy(t, error, lw=0.9, color=f"C{i}", label=label)
+        if not label.startswith("paper"):
+            axes[1].plot(t, 1e3 * error, lw=0.9, color=f"C{i}", label=label)
+    axes[0].set_ylabel("|p - p_ref| [m]")
+    axes[1].set_ylabel("|p - p_ref| [mm]"), axes[1].set_xlabel("t [s]")
+    for a in axes:
+        a.grid(True, alpha=0.3), a.legend(loc="upper right")
+    fig.suptitle(f"Position error in {COMPARISON_CONDITION.replace('_', ' ')} (5 m/s steady + 5 m/s gusts every 10 s "
+                 "from 15 s, DESIGN.md 3)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

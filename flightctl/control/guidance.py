@@ -92,19 +92,36 @@ class Guidance:
         if clamped:
             ax *= horizontal_max / horizontal
             ay *= horizontal_max / horizontal
-        thrust_per_mass = math.sqrt(ax * ax + ay * ay + vertical * vertical)  # T/m = |a + g e3|
-        phi, theta = attitude_from_acceleration(ax, ay, thrust_per_mass, psi)
         if g.feedforward and not clamped:
-            dphi, dtheta, ddphi, ddtheta = attitude_reference_derivatives(
-                phi, theta, reference.jerk, reference.snap, thrust_per_mass)
+            jerk, snap = reference.jerk, reference.snap
         else:
-            dphi = dtheta = ddphi = ddtheta = 0.0
-        p = reference.position
-        v = reference.velocity
-        return AttitudeReference(
-            xi=(p[2], phi, theta, reference.yaw),
-            xi_dot=(v[2], dphi, dtheta, reference.yaw_rate),
-            xi_ddot=(acc_ref[2], ddphi, ddtheta, reference.yaw_acceleration),
-            acceleration=(ax, ay, az),
-            thrust_per_mass=thrust_per_mass,
-            tilt_clamped=clamped)
+            jerk = snap = None
+        return attitude_reference(reference, ax, ay, vertical, psi, jerk, snap, clamped)
+
+
+def attitude_reference(reference, ax: float, ay: float, vertical: float, psi: float,
+                       jerk=None, snap=None, clamped: bool = False) -> AttitudeReference:
+    """The inner loop's reference for a horizontal acceleration (ax, ay) and a vertical specific
+    force ``vertical`` = a_z + g (m/s^2): angles by the corrected eq 31, their rates and
+    accelerations by eq 32-33 from ``jerk`` and ``snap`` (x, y; m/s^3, m/s^4), or zero when
+    they are None; z, psi and their derivatives from the trajectory ``reference``.
+
+    The guidance PD feeds the reference's jerk and snap; the translational loop
+    (flightctl.control.translational) feeds its command filter's."""
+    thrust_per_mass = math.sqrt(ax * ax + ay * ay + vertical * vertical)  # T/m = |a + g e3|
+    phi, theta = attitude_from_acceleration(ax, ay, thrust_per_mass, psi)
+    if jerk is not None:
+        dphi, dtheta, ddphi, ddtheta = attitude_reference_derivatives(
+            phi, theta, jerk, snap, thrust_per_mass)
+    else:
+        dphi = dtheta = ddphi = ddtheta = 0.0
+    p = reference.position
+    v = reference.velocity
+    acc_ref = reference.acceleration
+    return AttitudeReference(
+        xi=(p[2], phi, theta, reference.yaw),
+        xi_dot=(v[2], dphi, dtheta, reference.yaw_rate),
+        xi_ddot=(acc_ref[2], ddphi, ddtheta, reference.yaw_acceleration),
+        acceleration=(ax, ay, acc_ref[2]),
+        thrust_per_mass=thrust_per_mass,
+        tilt_clamped=clamped)

@@ -83,11 +83,14 @@ class CompositeLearningNdo:
 
     ``model`` provides ``drift(xi, xi_dot) -> F``, ``apply_input(xi, u) -> B u``,
     ``solve_input(xi, v) -> u`` (u = B^-1 v), ``saturate(u) -> (u_applied, saturated)`` and
-    ``network_inputs(xi, u_prev) -> list`` with ``network_input_scale``.
+    ``network_inputs(xi, u_prev) -> list`` with ``network_input_scale``.  A model whose network
+    needs the rate as well (the translational loop's drag depends on velocity) sets the class
+    attribute ``network_uses_rate = True`` and gets ``network_inputs(xi, u_prev, xi_dot)``.
     """
 
     def __init__(self, model, gains: NdoGains, n_hidden: int = 20, seed: int = 0):
         self.model = model
+        self._network_uses_rate = bool(getattr(model, "network_uses_rate", False))
         self.n = len(gains.lambda1)
         inputs = len(model.network_input_scale)
         self.network = ExtremeLearningMachine(inputs, n_hidden, model.network_input_scale, seed)
@@ -117,8 +120,13 @@ class CompositeLearningNdo:
         self.u_prev = list(u_prev) if u_prev is not None else list(self.model.trim_input())
         self._initialised = xi is not None
 
-    def step(self, xi, xi_dot, xi_des, xi_dot_des, xi_ddot_des, dt: float) -> list[float]:
-        """One control step: returns the applied (saturated) input u; advances all states by dt."""
+    def step(self, xi, xi_dot, xi_des, xi_dot_des, xi_ddot_des, dt: float,
+             freeze: bool = False) -> list[float]:
+        """One control step: returns the applied (saturated) input u; advances all states by dt.
+
+        ``freeze`` holds the adaptation (W, eta, int(e)) for this step as the model's own
+        saturation does, for a limit the model cannot see (an outer loop while the inner loop's
+        actuators saturate); like saturation it acts only with ``freeze_on_saturation``."""
         g = self.gains
         model = self.model
         n = self.n
@@ -135,7 +143,9 @@ class CompositeLearningNdo:
                for i in range(n)]                                       # eq 21
 
         if g.use_nn:
-            mu = self.network.features(model.network_inputs(xi, self.u_prev))
+            mu = self.network.features(
+                model.network_inputs(xi, self.u_prev, xi_dot) if self._network_uses_rate
+                else model.network_inputs(xi, self.u_prev))
             delta_hat = (mu @ self.weights).tolist()                    # eq 23
         else:
             mu = None
@@ -157,7 +167,7 @@ class CompositeLearningNdo:
             self.xi_hat_dot[i] += dt * xi_hat_ddot[i]
             self.observer_error_integral[i] += dt * e_d[i]
 
-        frozen = saturated and g.freeze_on_saturation
+        frozen = (saturated or freeze) and g.freeze_on_saturation
         if not frozen:
             for i in range(n):
                 self.error_integral[i] += dt * e[i]

@@ -1,0 +1,120 @@
+"""The trajectories a flight mode flies, built from the mission: takeoff, hold, land, time shifts.
+
+All of them have ``sample(t) -> Reference`` and ``duration``, with t the flight loop's time
+(seconds since the flight's first state sample), so the loop can swap them on a mode change
+without a jump in time.  Pure: no clock, no I/O.
+"""
+from __future__ import annotations
+
+import math
+
+from flightctl.trajectory import Hover, Reference, Step, Waypoints
+
+TAKEOFF_TIME_S = 8.0        # ground start: climb to the mission's first point in this time
+LAND_RATE_MPS = 0.5         # a commanded or failsafe landing descends at this rate
+ZERO3 = (0.0, 0.0, 0.0)
+
+
+class TakeoffThen:
+    """Ground start: a smooth climb from where the vehicle rests to the mission's first point,
+    then the mission, with mission time shifted by the takeoff time."""
+
+    def __init__(self, mission, ground_position, takeoff_time: float = TAKEOFF_TIME_S):
+        first = mission.sample(0.0).position
+        self.mission = mission
+        self.takeoff_time = takeoff_time
+        self.climb = Waypoints([0.0, takeoff_time], [tuple(ground_position), tuple(first)])
+        self.duration = takeoff_time + mission.duration
+
+    def sample(self, t: float):
+        if t < self.takeoff_time:
+            return self.climb.sample(t)
+        return self.mission.sample(t - self.takeoff_time)
+
+
+class AtStart:
+    """A mission placed where the vehicle is when it is found: ``hover`` holds that point (1 m
+    up from a ground start), ``step`` steps 1 m north from it.  Resolved at the first sample."""
+
+    def __init__(self, kind: str, duration: float = 10.0):
+        if kind not in ("hover", "step"):
+            raise ValueError(f"no start-relative mission {kind!r}")
+        self.kind, self.duration = kind, duration
+
+    def resolve(self, position):
+        here = (position[0], position[1], max(position[2], 1.0))
+        if self.kind == "hover":
+            return Hover(here, self.duration)
+        return Step(here, (here[0] + 1.0, here[1], here[2]), 1.0, self.duration)
+
+
+class Truncated:
+    """A mission flown only for its first ``duration`` seconds (short test flights)."""
+
+    def __init__(self, mission, duration: float):
+        self.mission, self.duration = mission, min(duration, mission.duration)
+
+    def sample(self, t: float):
+        return self.mission.sample(t)
+
+
+class Shifted:
+    """``trajectory`` started ``offset`` seconds late: sample(t) = trajectory.sample(t - offset)."""
+
+    def __init__(self, trajectory, offset: float):
+        self.trajectory, self.offset = trajectory, offset
+        self.duration = offset + trajectory.duration
+
+    def sample(self, t: float):
+        return self.trajectory.sample(t - self.offset)
+
+
+class LandHere:
+    """Land where the vehicle is: hold x, y and descend at a constant rate from loop time t0."""
+
+    def __init__(self, position, t0: float, descent_rate: float = LAND_RATE_MPS, yaw: float = 0.0):
+        self.position, self.t0, self.rate, self.yaw = tuple(position), t0, descent_rate, yaw
+        self.duration = t0 + max(position[2], 0.0) / descent_rate + 1.0
+
+    def sample(self, t: float):
+        z = max(self.position[2] - self.rate * max(t - self.t0, 0.0), 0.0)
+        vz = -self.rate if 0.0 < z < self.position[2] else 0.0
+        return Reference((self.position[0], self.position[1], z), (0.0, 0.0, vz), ZERO3, ZERO3, ZERO3,
+                         self.yaw, 0.0, 0.0)
+
+
+class HoldHere:
+    """Hover at rest where the hold began, with its yaw, for as long as the mode lasts."""
+
+    duration = math.inf
+
+    def __init__(self, position, yaw: float = 0.0):
+        self._reference = Reference(tuple(position), ZERO3, ZERO3, ZERO3, ZERO3, yaw, 0.0, 0.0)
+
+    def sample(self, t: float):
+        return self._reference
+
+
+def prepare() -> None:
+    """Pay the takeoff climb's one-off cost (the minimum-snap solve imports scipy, about 0.5 s)
+    before the vehicle is found, not in its first control step."""
+    Waypoints([0.0, TAKEOFF_TIME_S], [(0.0, 0.0, 0.0), (0.0, 0.0, 1.0)])
+
+
+def resolve_at_start(mission, position):
+    """A start-relative mission (also inside Truncated) placed at ``position``."""
+    if isinstance(mission, AtStart):
+        return mission.resolve(position)
+    if isinstance(mission, Truncated) and isinstance(mission.mission, AtStart):
+        return Truncated(mission.mission.resolve(position), mission.duration)
+    return mission
+
+
+def takeoff_trajectory(mission, ground_position, t_start: float):
+    """The climb from ``ground_position`` to the mission, then the mission, from loop time
+    ``t_start``; a Truncated (--duration) limit counts the takeoff too."""
+    if isinstance(mission, Truncated):
+        flight = Truncated(TakeoffThen(mission.mission, ground_position), mission.duration)
+    else:
+        flight = TakeoffThen(mission, ground_position)
+    return Shifted(flight, t_start) if t_start else flight

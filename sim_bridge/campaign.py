@@ -1,0 +1,250 @@
+"""Monte Carlo campaigns: over which envelope of winds, gusts, model errors and seeds does a gain set
+hold, and how does it compare with the baseline?  Flies thousands of in-process flights on Dask.
+
+``python -m sim_bridge.campaign SPEC.toml`` (or ``flightctl campaign SPEC.toml``) reads the spec
+(sim_bridge/campaign_spec.py documents it; campaigns/ has two examples), checks it completely,
+then flies every variant on every disturbance sample on a dask.distributed LocalCluster (one
+single-threaded worker process per core, closed at the end) or, with ``--scheduler``, on an
+existing Dask cluster.  Each result is appended to ``OUT/results.jsonl`` as it arrives; running
+the same command again resumes, flying only what is missing.  When every flight is done it writes
+``flights.csv`` (one row per flight: inputs and metrics), ``summary.csv`` / ``summary.md`` (per
+variant: failure rate, median / p95 / max of the metrics) and the figures
+``rmse_distributions.png``, ``envelope.png`` and ``worst_flights.png``.  ``--tune`` searches the
+``[tune]`` gains instead, ranks them over the same disturbance set and writes ``best.params``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+from . import campaign_report as report
+from .campaign_run import ResultsFileError, ResultStore, Progress, dask_client, fly_all, fly_traces
+from .campaign_spec import METRIC_DOCS, SpecError, input_help, load_spec, plan
+
+EXIT_SPEC, EXIT_FLIGHT_ERRORS, EXIT_INTERRUPTED = 2, 1, 130
+
+EPILOG = f"""\
+spec (TOML; unknown keys and impossible ranges are refused with the file and key):
+  [campaign]  seed (required), name, description
+  [flight]    params, sim_params (paths relative to the spec; default params/paper.params,
+              params/sim_paper.params), trajectory ("paper"), trajectory_options, duration [s],
+              control_rate_hz, start ("air" | "ground")
+  [variants]  a list of flightctl variants, or name = {{variant, params, set = {{NAME = value}}}}
+  [sampling]  samples (every variant flies each), method ("random" | "lhs")
+  [inputs]    name = value | {{uniform = [lo, hi]}} | {{normal = [mean, std], min, max}}
+              | {{choice = [...], weights = [...]}} | {{grid = [...]}} | {{grid = {{start, stop, num}}}}
+  [metrics]   summary = [metrics], failure = {{metric = threshold}} (diverged always fails)
+  [report]    envelope (input on the envelope's x axis), worst (flights per variant), worst_by
+  [tune]      variant, method ("grid" | "random" | "lhs"), candidates, seed, metric,
+              statistic ("median" | "mean" | "max" | "failure_rate" | "p95" ...), samples,
+              include_base, gains = {{NAME = distribution}}
+
+inputs:
+{input_help()}
+
+metrics:
+""" + "\n".join(f"  {k:<20} {v}" for k, v in METRIC_DOCS.items()) + """
+
+seeds: sample i draws from numpy SeedSequence(seed, spawn_key=(i, 0)) (or row i of a seeded Latin
+hypercube) and flies with SIM_SEED from SeedSequence(seed, spawn_key=(i, 1)): results do not
+depend on where or in what order flights run.
+
+exit status: 0 done (or stopped by --limit), 1 some flights raised, 2 bad spec or results file,
+130 interrupted (run the same command again to resume).
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="flightctl campaign",
+        description="Monte Carlo campaigns on the in-process simulator, on Dask: fly every\n"
+                    "controller variant of SPEC over sampled winds, gusts, model errors, initial\n"
+                    "offsets and seeds; write a CSV row per flight, a summary per variant and\n"
+                    "figures (RMSE distributions, failure rate against wind speed, the worst\n"
+                    "flights); resume an interrupted campaign; search gains with --tune.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("spec", metavar="SPEC.toml", help="campaign spec (see below; examples in campaigns/)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (default out/campaigns/SPEC-NAME, "
+                    "with _tune for --tune); holds results.jsonl, the resume point")
+    ap.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                    help="run on this existing Dask scheduler instead of a LocalCluster")
+    ap.add_argument("--workers", type=int, metavar="N",
+                    help="LocalCluster worker processes (default: one per core)")
+    ap.add_argument("--tune", action="store_true", help="search the [tune] gains and write best.params")
+    ap.add_argument("--fresh", action="store_true", help="discard the results already in --out")
+    ap.add_argument("--limit", type=int, metavar="N", help="fly at most N new flights, then stop "
+                    "(run again to continue)")
+    ap.add_argument("--check", action="store_true", help="check the spec, print the plan, fly nothing")
+    ap.add_argument("--no-figures", action="store_true", help="write the tables only")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    return ap
+
+
+def _log(*parts) -> None:
+    print(*parts, file=sys.stderr, flush=True)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        _log("error: --workers must be at least 1")
+        return EXIT_SPEC
+    if args.workers is not None and args.scheduler:
+        _log("error: --workers sizes the LocalCluster; an existing --scheduler has its own workers")
+        return EXIT_SPEC
+    try:
+        spec = load_spec(args.spec)
+        flights, gains = plan(spec, tune=args.tune)
+    except SpecError as e:
+        _log(f"error: {e}")
+        return EXIT_SPEC
+    mode = "tune" if args.tune else "compare"
+    variants = list(dict.fromkeys(f.variant for f in flights))
+    samples = len(flights) // len(variants)
+    out = Path(args.out) if args.out else Path("out/campaigns") / (spec.path.stem + ("_tune" if args.tune else ""))
+    what = "candidates" if args.tune else "variants"
+    intro = (f"campaign {spec.name!r} ({mode}, fingerprint {spec.fingerprint(mode)}): "
+             f"{len(variants)} {what} x {samples} samples = {len(flights)} flights")
+    if args.check:
+        print(intro)
+        print(f"  {what}: {', '.join(variants)}")
+        for name, dist in spec.inputs.items():
+            print(f"  {name} = {dist.describe()}")
+        if args.tune:
+            tune = spec.tune
+            print(f"  tune: {tune.method} search of {len(gains) - tune.include_base} candidates from "
+                  f"{tune.variant!r}, ranked by the {tune.statistic} of {tune.metric}")
+            for name, dist in tune.gains.items():
+                print(f"    {name} = {dist.describe()}")
+        print(f"  output: {out}")
+        return 0
+
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # kill PID: stop cleanly, as Ctrl-C does
+    started = time.monotonic()
+    store = None
+    try:
+        store = ResultStore(out / "results.jsonl", {"campaign": spec.name, "mode": mode,
+                                                    "fingerprint": spec.fingerprint(mode),
+                                                    "spec": str(spec.path), "flights": len(flights)},
+                            fresh=args.fresh)
+        before = sum(f.key in store.done for f in flights)
+        _log(intro + (f"; {before} already in {store.path}" if before else ""))
+        if store.dropped:
+            _log(f"  dropped {store.dropped} unfinished line at the end of {store.path}")
+        errors, traces, flown = [], {}, 0
+        need_cluster = before < len(flights) or not args.no_figures
+        if need_cluster:
+            with dask_client(args.scheduler, args.workers, log=_log) as client:
+                progress = Progress(len(flights), before, enabled=not args.quiet)
+                try:
+                    errors = fly_all(client, flights, store, progress, limit=args.limit)
+                finally:
+                    progress.close()
+                flown = sum(f.key in store.done for f in flights) - before
+                complete = all(f.key in store.done for f in flights)
+                if complete and not args.no_figures:
+                    worst = report.worst_flights(spec, flights, store.done, _figure_variants(spec, flights, store.done, gains, args.tune))
+                    traces = fly_traces(client, worst)
+        complete = all(f.key in store.done for f in flights)
+        wall = time.monotonic() - started
+        _timing(out, store, flights, flown, wall, args)
+        for flight, text in errors[:5]:
+            _log(f"error: flight {flight.key}: {text}")
+        if errors:
+            _log(f"error: {len(errors)} flights raised (not stored; a rerun retries them)")
+        if not complete:
+            left = len(flights) - sum(f.key in store.done for f in flights)
+            _log(f"{left} flights still to fly; run the same command again to continue")
+            return EXIT_FLIGHT_ERRORS if errors else 0
+        _write_outputs(spec, flights, store.done, gains, out, args, traces)
+        return EXIT_FLIGHT_ERRORS if errors else 0
+    except ResultsFileError as e:
+        _log(f"error: {e}")
+        return EXIT_SPEC
+    except KeyboardInterrupt:
+        n = 0 if store is None else sum(f.key in store.done for f in flights)
+        _log(f"\ninterrupted: {n} of {len(flights)} flights are stored in {out / 'results.jsonl'}; "
+             "run the same command again to resume")
+        return EXIT_INTERRUPTED
+    finally:
+        if store is not None:
+            store.close()
+
+
+def _figure_variants(spec, flights, done, gains, tune: bool) -> list[str]:
+    """Variants the figures show: all of them, or for a tuning run the starting gains and the best."""
+    variants = list(dict.fromkeys(f.variant for f in flights))
+    if not tune:
+        return variants
+    rows = report.flight_rows(spec, flights, done, gains)
+    ranked = report.rank_candidates(spec, rows, variants, gains)
+    return list(dict.fromkeys(["base", ranked[0]["candidate"]] if "base" in variants
+                              else [ranked[0]["candidate"]]))
+
+
+def _timing(out: Path, store: ResultStore, flights, flown: int, wall: float, args) -> None:
+    compute = sum(store.done[f.key]["elapsed_s"] for f in flights if f.key in store.done)
+    entry = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "flown": flown, "wall_s": round(wall, 3),
+             "scheduler": args.scheduler, "workers": args.workers,
+             "stored": sum(f.key in store.done for f in flights),
+             "flight_compute_s_all_stored": round(compute, 3)}
+    with open(out / "runs.jsonl", "a", encoding="utf-8") as f:
+        f.write(json.dumps(entry) + "\n")
+    if flown:
+        _log(f"flew {flown} flights in {wall:.1f} s wall ({wall / flown:.3f} s per flight)")
+
+
+def _write_outputs(spec, flights, done, gains, out: Path, args, traces: dict) -> None:
+    variants = list(dict.fromkeys(f.variant for f in flights))
+    rows = report.flight_rows(spec, flights, done, gains)
+    report.write_csv(out / "flights.csv", rows)
+    summary = report.summary_rows(spec, rows, variants)
+    report.write_csv(out / "summary.csv", summary)
+    table = report.markdown_table(summary)
+    (out / "summary.md").write_text(table, encoding="utf-8")
+    written = ["flights.csv", "summary.csv", "summary.md"]
+    shown = variants
+    if args.tune:
+        ranked = report.rank_candidates(spec, rows, variants, gains)
+        report.write_csv(out / "tune.csv", ranked)
+        controllers = {f.variant: f.ctrl for f in flights}
+        best = report.write_best_params(spec, ranked, controllers, out / "best.params", args.spec)
+        written += ["tune.csv", "best.params"]
+        shown = _figure_variants(spec, flights, done, gains, True)
+        print(report.markdown_table(ranked[:10]), end="")
+        key = f"{spec.tune.metric}_{spec.tune.statistic}"
+        gain_text = ", ".join(f"{k} = {best[k]:.4g}" if isinstance(best[k], float) else f"{k} = {best[k]}"
+                              for k in spec.tune.gains)
+        print(f"best: {best['candidate']} ({gain_text}): {spec.tune.statistic} {spec.tune.metric} "
+              f"{best[key]:.4g}, failure rate {best['failure_rate']:.3g} -> {out / 'best.params'}")
+    else:
+        print(table, end="")
+    if not args.no_figures:
+        title = f"campaign {spec.name}: {len(flights) // len(variants)} samples per {'candidate' if args.tune else 'variant'}"
+        report.rmse_distributions(rows, shown, out / "rmse_distributions.png", title)
+        written.append("rmse_distributions.png")
+        if spec.envelope:
+            report.envelope(spec, rows, shown, out / "envelope.png", title)
+            written.append("envelope.png")
+        worst = [f for f in flights if f.key in traces]
+        report.worst_figure(spec, worst, done, traces, shown, out / "worst_flights.png", title)
+        if worst:
+            written.append("worst_flights.png")
+        if args.tune:
+            report.tune_figure(spec, report.rank_candidates(spec, rows, variants, gains),
+                               out / "tune.png", title)
+            written.append("tune.png")
+    _log(f"wrote {', '.join(written)} in {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""Flying a campaign: one flight on a worker, the append-only results file, the Dask executor.
+
+The results file (``results.jsonl``) starts with a header line holding the spec's fingerprint,
+then one JSON line per finished flight, written and flushed as each result arrives (in arrival
+order).  Starting the same campaign again reads it, drops a line cut short by a kill, and flies
+only the flights whose ``variant/sample`` key is not there yet.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flightctl.trajectory import make_trajectory
+
+from .campaign_spec import Flight
+from .runner import run_flight
+
+RESULTS_FORMAT = 1
+TRACE_POINTS = 1500  # worst-flight traces are decimated to about this many samples
+
+
+# --- one flight (runs on a worker) --------------------------------------------------------------
+def fly(flight: Flight, trace: bool = False) -> dict:
+    """Fly one flight on the in-process runner and return its metrics (and, with ``trace``, the
+    decimated true position, reference and error for the worst-flight figure)."""
+    started = time.perf_counter()
+    trajectory = make_trajectory(flight.trajectory, **flight.trajectory_options)
+    result = run_flight(flight.ctrl, flight.sim, trajectory, control_rate_hz=flight.control_rate_hz,
+                        duration=flight.duration, record=True, start=flight.start,
+                        wind_options=flight.wind_options, initial_offset=flight.initial_offset)
+    rec = result.record
+    error = np.linalg.norm(rec["position"] - rec["position_ref"], axis=1)
+    finite = error[np.isfinite(error)]
+    touchdown = None if result.touchdown is None else float(result.touchdown.vertical_speed)
+    metrics = {
+        "rmse_position": float(result.rmse_position),
+        "rmse_xi": float(result.rmse_xi),
+        "max_error": float(finite.max()) if finite.size and finite.size == error.size else math.inf,
+        "saturation_fraction": float(result.saturation_fraction),
+        "diverged": bool(result.diverged),
+        "touchdown_speed": touchdown,
+    }
+    out = {"variant": flight.variant, "sample": flight.sample, "metrics": metrics,
+           "flown_s": float(result.duration_s), "elapsed_s": time.perf_counter() - started,
+           "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    if trace:
+        step = max(1, len(error) // TRACE_POINTS)
+        out["trace"] = {"t": rec["t"][::step, 0], "position": rec["position"][::step],
+                        "position_ref": rec["position_ref"][::step], "error": error[::step]}
+    return out
+
+
+# --- results file ---------------------------------------------------------------------------------
+class ResultsFileError(RuntimeError):
+    pass
+
+
+class ResultStore:
+    """Append-only JSON-lines results of one campaign (module docstring)."""
+
+    def __init__(self, path: Path, header: dict, fresh: bool = False):
+        self.path = Path(path)
+        self.header = dict(header, format=RESULTS_FORMAT)
+        self.done: dict[str, dict] = {}
+        self.dropped = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if fresh and self.path.exists():
+            self.path.unlink()
+        if self.path.exists():
+            self._resume()
+        else:
+            with open(self.path, "w", encoding="utf-8") as f:
+                f.write(json.dumps(self.header) + "\n")
+        self._file = open(self.path, "a", encoding="utf-8")
+
+    def _resume(self) -> None:
+        with open(self.path, "rb") as f:
+            data = f.read()
+        if data and not data.endswith(b"\n"):  # a kill cut the last line short: drop it
+            cut = data.rfind(b"\n") + 1
+            self.dropped += 1
+            with open(self.path, "r+b") as f:
+                f.truncate(cut)
+            data = data[:cut]
+        lines = data.decode("utf-8").splitlines()
+        try:
+            header = json.loads(lines[0]) if lines else None
+        except json.JSONDecodeError:
+            header = None
+        if not isinstance(header, dict) or "fingerprint" not in header:
+            raise ResultsFileError(f"{self.path} is not a campaign results file; use --fresh to "
+                                   "overwrite it or choose another --out")
+        if header.get("fingerprint") != self.header["fingerprint"]:
+            raise ResultsFileError(
+                f"{self.path} holds results of another spec or mode (fingerprint "
+                f"{header.get('fingerprint')}, this run {self.header['fingerprint']}): use --fresh "
+                "to discard them or choose another --out")
+        for n, line in enumerate(lines[1:], 2):
+            try:
+                row = json.loads(line)
+                self.done[f"{row['variant']}/{row['sample']}"] = row
+            except (json.JSONDecodeError, KeyError, TypeError):
+                raise ResultsFileError(f"{self.path}:{n}: not a result line; use --fresh to "
+                                       "start again") from None
+
+    def add(self, row: dict) -> None:
+        key = f"{row['variant']}/{row['sample']}"
+        self._file.write(json.dumps(row) + "\n")
+        self._file.flush()
+        self.done[key] = row
+
+    def close(self) -> None:
+        self._file.close()
+
+
+# --- progress -------------------------------------------------------------------------------------
+class Progress:
+    """A one-line progress bar on stderr (a line every 10 % when stderr is not a terminal)."""
+
+    def __init__(self, total: int, done: int = 0, stream=None, enabled: bool = True,
+                 what: str = "flights"):
+        self.total, self.done, self.start_done = total, done, done
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.what = what
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.started = time.monotonic()
+        self._last_decile = -1
+        self.errors = 0
+        self.show()
+
+    def update(self, n: int = 1, error: bool = False) -> None:
+        self.done += n
+        self.errors += error
+        self.show()
+
+    def show(self, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        frac = self.done / self.total if self.total else 1.0
+        decile = int(frac * 10)
+        if not self.tty and not final and decile == self._last_decile:
+            return
+        self._last_decile = decile
+        elapsed = time.monotonic() - self.started
+        new = self.done - self.start_done
+        rate = new / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else math.nan
+        bar = "#" * int(frac * 30) + "-" * (30 - int(frac * 30))
+        resumed = f", {self.start_done} resumed" if self.start_done else ""
+        errors = f", {self.errors} errors" if self.errors else ""
+        text = (f"[{bar}] {self.done}/{self.total} {self.what}{resumed}{errors}  {rate:.2f}/s  "
+                f"elapsed {_clock(elapsed)}  eta {_clock(eta)}")
+        self.stream.write(("\r" + text + "\033[K") if self.tty else text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.show(final=True)
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _clock(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--"
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m // 60}:{m % 60:02d}:{s:02d}" if m >= 60 else f"{m}:{s:02d}"
+
+
+# --- Dask -----------------------------------------------------------------------------------------
+def cores() -> int:
+    """CPU cores this process may use (the default number of LocalCluster workers)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, workers: int | None, log=print):
+    """A Client on ``scheduler`` (an existing cluster, left running), or on a LocalCluster of
+    ``workers`` single-threaded worker processes (default one per core) that is closed on exit."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        client = Client(scheduler, timeout="20s")
+        try:
+            n = len(client.scheduler_info().get("workers", {}))
+            log(f"dask: scheduler {scheduler}, {n} workers")
+            yield client
+        finally:
+            client.close()
+        return
+    n = workers or cores()
+    # loopback only; the scheduler's HTTP routes (health, metrics) on a free port, not 8787
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=":0", silence_logs=40) as cluster, Client(cluster) as client:
+        log(f"dask: LocalCluster of {n} worker process{'es' if n != 1 else ''} at {cluster.scheduler_address}")
+        yield client
+
+
+def fly_all(client, flights: list[Flight], store: ResultStore, progress: Progress,
+            limit: int | None = None, log=print) -> list[tuple[Flight, str]]:
+    """Fly every flight not in ``store`` on ``client``; store each result as it arrives.
+    Returns the flights that raised, with their error text (not stored, so a rerun retries them)."""
+    from distributed import as_completed
+
+    pending = [f for f in flights if f.key not in store.done]
+    if limit is not None:
+        pending = pending[:limit]
+    if not pending:
+        return []
+    futures = client.map(fly, pending, pure=False)
+    by_future = dict(zip(futures, pending))
+    errors = []
+    try:
+        for future in as_completed(futures):
+            flight = by_future[future]
+            try:
+                row = future.result()
+            except Exception as e:  # a flight that raises is reported, not stored
+                errors.append((flight, f"{type(e).__name__}: {e}"))
+                progress.update(error=True)
+                continue
+            store.add(row)
+            progress.update()
+    finally:
+        unfinished = [f for f in futures if not f.done()]
+        if unfinished:
+            client.cancel(unfinished)
+    return errors
+
+
+def fly_traces(client, flights: list[Flight]) -> dict[str, dict]:
+    """Fly ``flights`` again with traces (they are deterministic) and return key -> trace."""
+    if not flights:
+        return {}
+    futures = client.map(fly, flights, trace=True, pure=False)
+    return {f.key: r["trace"] for f, r in zip(flights, client.gather(futures))}

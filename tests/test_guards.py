@@ -1,0 +1,395 @@
+"""Numerical guards and arming checks (flightctl.guards, flightctl.modes, the flight loop's use of
+them).  The loop flies an in-process lockstep vehicle (sim_bridge's Simulation behind a fake link
+that answers each command with the next sample's messages), so every sample and every command is
+seen here; one test arms over MAVLink against the real programs.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import time
+
+import pytest
+
+from flightctl.control.quad import Measurement, QuadController
+from flightctl.guards import SampleGuard, hover_commands, safe_commands
+from flightctl.link import mavlink
+from flightctl.loop import FlightLoop, LoopOptions
+from flightctl.messages import StateSample
+from flightctl.missions import Truncated
+from flightctl.modes import Facts, Mode, ModeMachine, arming_refusal, level_and_still, parameter_problems
+from flightctl.param_decls import default_params
+from flightctl.rotations import euler_to_quat
+from flightctl.trajectory import Hover, PaperTrajectory
+from sim_bridge.param_decls import default_sim_params
+from sim_bridge.sim_messages import sample_messages
+from sim_bridge.simulation import Simulation, trim_on_reference
+
+RATE_HZ = 250.0
+PERIOD_US = 4000
+
+
+class FakeVehicle:
+    """A lockstep vehicle in process: ``poll`` hands the loop the current sample's messages once;
+    a HIL_ACTUATOR_CONTROLS for it steps the simulation to the next one.  ``corrupt(k, msgs)``
+    may change sample k's messages (the truth is unchanged)."""
+
+    def __init__(self, initial_state, corrupt=None, n_samples=200):
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+        self.sim = Simulation(default_sim_params().as_dict(), initial_state)
+        self.corrupt, self.n_samples = corrupt, n_samples
+        self.k, self.commands, self.dropped = 0, [], {}
+        self._out = self._sample()
+
+    def _sample(self):
+        msgs = sample_messages(self.mav, self.k * PERIOD_US, self.sim, with_gps=False)
+        return self.corrupt(self.k, msgs) if self.corrupt else msgs
+
+    def poll(self, timeout=0.0):
+        out, self._out = self._out, []
+        return [(m, time.monotonic_ns()) for m in out]
+
+    def send(self, msg):
+        return True
+
+    def send_batch(self, msgs):
+        for m in msgs:
+            if m.get_type() == "HIL_ACTUATOR_CONTROLS":
+                self.commands.append((m.time_usec, list(m.controls[:4]), m.mode))
+                if m.time_usec == self.k * PERIOD_US and self.k < self.n_samples:
+                    controls = list(m.controls[:4]) if m.mode & 128 else [0.0] * 4
+                    for _ in range(4):
+                        self.sim.step(controls)
+                    self.k += 1
+                    self._out = self._sample()
+        return True
+
+
+class FakeGcs:
+    """What the loop asks of a ground station: service, parameter changes and STATUSTEXT."""
+
+    def __init__(self):
+        self.texts: list[tuple[int, str]] = []
+        self.param_changes = []
+
+    def service(self, loop):
+        pass
+
+    def statustext(self, severity, text):
+        self.texts.append((severity, text))
+
+    def heartbeat_age(self, now):
+        return None
+
+    def counters(self):
+        return {}
+
+
+def paper_params(**overrides):
+    p = default_params()
+    p.load("params/paper.params")
+    p.update(overrides)
+    return p.as_dict()
+
+
+def fly(corrupt=None, steps=100, params=None, mission=None, initial=None, hook=None, samples=None):
+    """``steps`` control steps of ``mission`` (the paper's by default), then the flight ends; the
+    vehicle has ``samples`` samples (default: as many)."""
+    mission = Truncated(mission or PaperTrajectory(), steps / RATE_HZ)
+    vehicle = FakeVehicle(initial or trim_on_reference(PaperTrajectory().sample(0.0)), corrupt, samples or steps)
+    gcs = FakeGcs()
+    loop = FlightLoop(vehicle, params or paper_params(), mission,
+                      LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True), gcs=gcs)
+    if hook is not None:
+        original = loop._act
+
+        def act(sample, received_ns):
+            hook(loop, sample)
+            original(sample, received_ns)
+        loop._act = act
+    summary = loop.run()
+    return loop, vehicle, gcs, summary
+
+
+def odometry_of(msgs):
+    return next(m for m in msgs if m.get_type() == "ODOMETRY")
+
+
+# --- input guards ---------------------------------------------------------------------------------
+
+BAD_SAMPLES = {  # sample index -> (field changes on its ODOMETRY, the reason counted)
+    10: ({"x": math.nan}, "non_finite"),
+    20: ({"vz": math.inf}, "non_finite"),
+    30: ({"q": (0.9, 0.0, 0.0, 0.0)}, "quaternion"),
+    40: ({"rollspeed": 50.0}, "rate_range"),
+    50: ({"z": -3.0e6}, "position_range"),
+    60: ({"vx": 1.0e4}, "velocity_range"),
+    70: ({"x": 25.0}, "position_jump"),
+    80: ({"frame_id": mavlink.MAV_FRAME_BODY_FRD}, "unsupported_frame"),
+}
+
+
+def test_absurd_samples_are_rejected_before_the_estimator_and_counted():
+    """Sample k carries, after its good ODOMETRY, a newer copy with one absurd field: the copy is
+    dropped before the estimator and counted by reason; the good one is acted on."""
+    seen = []
+
+    def corrupt(k, msgs):
+        if k in BAD_SAMPLES:
+            bad = copy.copy(odometry_of(msgs))
+            bad.time_usec += 1
+            for name, value in BAD_SAMPLES[k][0].items():
+                setattr(bad, name, value)
+            msgs = msgs + [bad]
+        return msgs
+
+    loop, vehicle, _, summary = fly(corrupt=corrupt, steps=100, hook=lambda loop, s: seen.append(s))
+    expected = {reason: 0 for reason in summary["rejected_samples"]}
+    for _, reason in BAD_SAMPLES.values():
+        expected[reason] += 1
+    assert summary["rejected_samples"] == expected
+    assert summary["steps"] == 100 and len(seen) == 100
+    assert all(s.time_usec % PERIOD_US == 0 for s in seen)
+    for s in seen:  # the estimator saw only sane samples
+        m = s.measurement
+        assert all(math.isfinite(v) for v in (*m.position, *m.velocity, *m.quaternion, *m.rates))
+        assert abs(math.fsum(c * c for c in m.quaternion) - 1.0) < 1e-6 and max(map(abs, m.rates)) < 34.9
+    assert summary["rmse_position"] < 0.05
+    assert all(0.0 <= u <= 1.0 for _, controls, _ in vehicle.commands for u in controls)
+
+
+def sample(position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0), q=(1.0, 0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0), t_us=0):
+    return StateSample(t_us, Measurement(tuple(position), tuple(velocity), tuple(q), tuple(rates)), "odometry")
+
+
+def test_sample_guard_reasons_normalisation_jump_allowance_and_reset():
+    params = default_params().as_dict()
+    guard = SampleGuard(params)
+    assert guard.check(sample(q=(1.004, 0.0, 0.0, 0.0))) == ""          # within FS_Q_TOL: normalised
+    s = sample(q=(0.0, 0.0, 1.004, 0.0), t_us=1000)
+    assert guard.check(s) == "" and s.measurement.quaternion == pytest.approx((0.0, 0.0, 1.0, 0.0))
+    assert guard.check(sample(q=(1.05, 0.0, 0.0, 0.0), t_us=2000)) == "quaternion"
+    assert guard.check(sample(rates=(0.0, -35.0, 0.0), t_us=2000)) == "rate_range"
+    assert guard.check(sample(position=(0.0, 0.0, 2.5), t_us=2000)) == "position_jump"  # 1.5 m in 1 ms
+    moving = SampleGuard(params)
+    assert moving.check(sample(velocity=(10.0, 0.0, 0.0))) == ""
+    assert moving.check(sample(position=(5.5, 0.0, 1.0), t_us=500_000)) == ""  # 10 m/s for 0.5 s, +0.5 m
+    assert moving.check(sample(position=(7.0, 0.0, 1.0), t_us=510_000)) == "position_jump"
+    moving.reset()  # after a state loss the next sample starts afresh
+    assert moving.check(sample(position=(7.0, 0.0, 1.0), t_us=520_000)) == ""
+    assert guard.rejected["quaternion"] == 1 and guard.rejected["rate_range"] == 1
+    assert guard.rejected["position_jump"] == 1 and moving.rejected["position_jump"] == 1
+
+
+def test_commands_are_always_finite_and_in_range():
+    assert safe_commands([math.nan, 1.5, -0.2, 0.5]) == ([0.0, 1.0, 0.0, 0.5], True)
+    assert safe_commands([0.0, 1.0, 0.25, 0.75]) == ([0.0, 1.0, 0.25, 0.75], False)
+    assert safe_commands([math.inf, -math.inf, 0.1, 0.2])[0] == [0.0, 0.0, 0.1, 0.2]
+    u = hover_commands(default_params().as_dict())
+    assert u == [pytest.approx(math.sqrt(0.58 * 9.81 / 4 / 4.0))] * 4
+
+
+# --- the controller's state ---------------------------------------------------------------------
+
+def test_non_finite_controller_state_resets_to_the_pid_baseline_with_an_alarm():
+    poisoned = {}
+
+    def hook(loop, s):
+        k = (s.time_usec // PERIOD_US)
+        if k == 60:
+            loop.controller.inner.weights[3, 1] = math.nan
+            loop.controller.inner.eta[0] = math.inf
+            # the PID baseline: a fresh controller's first step on this sample (W = eta = 0)
+            fresh = QuadController(loop.params, loop.trajectory)
+            t = (s.time_usec - loop.t0_usec) * 1e-6
+            poisoned["baseline"] = fresh.step(s.measurement, t, 1.0 / RATE_HZ).rotor_commands
+        if k == 61:
+            poisoned["after"] = loop.last_output.rotor_commands
+            poisoned["weights_finite"] = loop.controller.inner.state_is_finite()
+
+    loop, vehicle, gcs, summary = fly(steps=150, hook=hook)
+    assert summary["numeric_resets"] == 1
+    assert poisoned["weights_finite"]
+    assert poisoned["after"] == pytest.approx(poisoned["baseline"], abs=1e-12)
+    alarms = [text for sev, text in gcs.texts if sev == mavlink.MAV_SEVERITY_CRITICAL]
+    assert alarms == ["controller state not finite: adaptive parts reset, PID fallback"]
+    assert any(e["text"] == alarms[0] for e in summary["events"])
+    assert all(math.isfinite(u) and 0.0 <= u <= 1.0 for _, controls, _ in vehicle.commands for u in controls)
+    assert summary["rmse_position"] < 0.1 and summary["steps"] == 150
+
+
+def test_adaptation_is_frozen_when_asked_landed_and_runs_otherwise():
+    params = paper_params()
+    hover = Hover((0.0, 0.0, 1.0), 10.0)
+    m = Measurement((0.0, 0.0, 0.999), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    frozen, free = QuadController(params, hover), QuadController(params, hover)
+    for i in range(20):
+        assert not free.inner.status.saturated
+        frozen.step(m, i / RATE_HZ, 1.0 / RATE_HZ, freeze=True)
+        free.step(m, i / RATE_HZ, 1.0 / RATE_HZ)
+    assert frozen.inner.weight_norm() == 0.0 and frozen.inner.eta == [0.0] * 4
+    assert frozen.inner.error_integral == [0.0] * 4
+    assert free.inner.weight_norm() > 0.0 and any(v != 0.0 for v in free.inner.eta)
+
+
+def test_the_loop_freezes_adaptation_on_the_ground():
+    """A ground start: the controller runs from the first sample, but nothing adapts before the
+    vehicle leaves the ground."""
+    from sim_bridge.physics.plant import trim_state
+    on_ground, in_air = [], []
+
+    def hook(loop, s):
+        if loop.controller is not None and loop.stats.steps > 0:  # the state the previous steps left
+            (on_ground if s.measurement.position[2] <= 0.04 else in_air).append(loop.controller.inner.weight_norm())
+    loop, vehicle, _, summary = fly(steps=1000, mission=Hover((0.0, 0.0, 1.0), 60.0),
+                                    initial=trim_state((0.0, 0.0, 0.0), (0, 0, 0), (0, 0, 0)), hook=hook)
+    assert len(on_ground) > 100 and max(on_ground) == 0.0
+    assert in_air and max(in_air) > 0.0  # once airborne it learns
+    assert [new for _, new, _ in loop.modes.history] == [Mode.GROUND, Mode.TAKEOFF, Mode.DISARMED]
+
+
+# --- arming checks ----------------------------------------------------------------------------------
+
+def test_arming_refusals_and_the_disarm_in_flight_rule():
+    params = default_params().as_dict()
+    level = Measurement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    tilted = Measurement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), euler_to_quat(0.3, 0.0, 0.0), (0.0, 0.0, 0.0))
+    spinning = Measurement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.5))
+    sliding = Measurement((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert level_and_still(level, params) == ""
+    assert "not level" in level_and_still(tilted, params)
+    assert "body rate" in level_and_still(spinning, params) and "speed" in level_and_still(sliding, params)
+    ok = dict(has_state=True, state_age_s=0.01, on_ground=True)
+    assert arming_refusal(Facts(**ok)) == ""
+    assert arming_refusal(Facts()) == "no fresh vehicle state"
+    assert arming_refusal(Facts(**{**ok, "state_age_s": 5.0})) == "no fresh vehicle state"
+    assert arming_refusal(Facts(**{**ok, "on_ground": False})) == "refusing to arm in the air"
+    assert "not level" in arming_refusal(Facts(**ok, not_level_or_still=level_and_still(tilted, params)))
+    weak = {**params, "MOT_T_MAX": 1.5}
+    assert any("thrust-to-weight" in p for p in parameter_problems(weak, 250.0))
+    assert any("k1 dt" in p for p in parameter_problems({**params, "NDO_K1_Z": 400.0}, 250.0))
+    assert any("out of range" in p for p in parameter_problems({**params, "VEH_MASS": -1.0}, 250.0))
+    assert parameter_problems(params, 250.0) == []
+    assert "parameters:" in arming_refusal(Facts(**ok, param_problems=parameter_problems(weak, 250.0)))
+
+    changes = []
+    machine = ModeMachine(lambda old, new, why: changes.append((old, new)))
+    assert machine.request("arm", Facts(**ok, not_level_or_still="not level"))[0] is False
+    assert machine.mode is Mode.DISARMED and changes == []
+    assert machine.request("arm", Facts(**ok)) == (True, "armed") and machine.mode is Mode.GROUND
+    assert machine.request("takeoff", Facts(**ok))[0] and machine.mode is Mode.TAKEOFF
+    flying = Facts(has_state=True, state_age_s=0.01, on_ground=False)
+    accepted, why = machine.request("disarm", flying)
+    assert not accepted and "21196" in why and machine.mode is Mode.TAKEOFF
+    assert machine.request("force_disarm", flying)[0] and machine.mode is Mode.DISARMED
+
+
+def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in_flight(tmp_path):
+    """A ground start without auto-arm: a parameter set that cannot hover is refused (COMMAND_ACK
+    DENIED and a STATUSTEXT saying why); fixed, the vehicle arms and takes off; a plain disarm in
+    flight is refused, a forced one (param2 21196) is not."""
+    import os
+    import signal
+    from test_failsafe import PAPER, SIM_PAPER, Gcs, free_port, process
+    gcs_port = free_port()
+    with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--no-auto-arm", "--quiet",
+                  "--mission", "hover", "--duration", "300", "--gcs", str(gcs_port), "--params", str(PAPER),
+                  "--sim-params", str(SIM_PAPER), "--", "--start", "ground"], tmp_path, "fc") as fc:
+        gcs = Gcs(gcs_port)
+        link = gcs.link
+
+        backlog = []
+
+        def wait(kind, predicate=lambda m: True, timeout=20.0):
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                link.send(link.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4))
+                backlog.extend(m for m, _ in link.poll(0.02))
+                while backlog:
+                    m = backlog.pop(0)
+                    if m.get_type() == "STATUSTEXT":
+                        gcs.texts.append(m.text)
+                    if m.get_type() == kind and predicate(m):
+                        return m
+            raise AssertionError(f"no {kind}; texts {gcs.texts}; {fc.stderr_text()}")
+
+        def command(cmd, *p):
+            p = list(p) + [0.0] * (7 - len(p))
+            link.mav.command_long_send(1, 1, cmd, 0, *p)
+            return wait("COMMAND_ACK", lambda m: m.command == cmd).result
+
+        arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+        wait("ATTITUDE")  # the vehicle was found (disarmed on the ground)
+        link.mav.param_set_send(1, 1, b"MOT_T_MAX", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        wait("PARAM_VALUE", lambda m: m.param_id == "MOT_T_MAX" and m.param_value == 1.0)
+        assert command(arm, 1) == mavlink.MAV_RESULT_DENIED
+        wait("STATUSTEXT", lambda m: "VEH_MASS" in m.text)  # chunked: the end of the reason
+        assert "arming refused: parameters: thrust-to-weight 0.70 < 1.2" in "".join(gcs.texts[-2:])
+        link.mav.param_set_send(1, 1, b"MOT_T_MAX", 4.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        wait("PARAM_VALUE", lambda m: m.param_id == "MOT_T_MAX" and m.param_value == 4.0)
+        assert command(arm, 1) == mavlink.MAV_RESULT_ACCEPTED
+        wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == Mode.GROUND.code)
+        assert command(mavlink.MAV_CMD_NAV_TAKEOFF) == mavlink.MAV_RESULT_ACCEPTED
+        wait("LOCAL_POSITION_NED", lambda m: m.z < -0.2, timeout=60)  # climbing (NED z is down)
+        assert command(arm, 0) == mavlink.MAV_RESULT_DENIED
+        wait("STATUSTEXT", lambda m: "21196" in m.text)
+        assert command(arm, 0, 21196) == mavlink.MAV_RESULT_ACCEPTED
+        wait("HEARTBEAT", lambda m: not m.base_mode & 128)
+        os.kill(fc.pid, signal.SIGTERM)
+        assert fc.wait(20) == 128 + signal.SIGTERM, fc.stderr_text()
+        link.close()
+
+
+# --- lost answers, hold and resume ----------------------------------------------------------------
+
+def test_a_resent_lockstep_sample_is_answered_again_not_recomputed():
+    """The fake loses the answer to sample 30 and, like sim_bridge, sends sample 30 again later:
+    the loop sends the same datagram again (the vehicle goes on) and counts it; a copy that
+    crosses the answer (too soon after it) is just stale."""
+    vehicle_box = []
+
+    class Lossy(FakeVehicle):
+        def send_batch(self, msgs):
+            if self.k == 30 and not hasattr(self, "lost"):
+                self.lost = msgs
+                vehicle_box.append(time.monotonic())
+                return True  # lost on the way
+            return super().send_batch(msgs)
+
+        def poll(self, timeout=0.0):
+            if self.k == 30 and hasattr(self, "lost") and not self._out and not hasattr(self, "resent"):
+                self.resent = True
+                time.sleep(0.03)  # well after the answer: a re-send
+                self._out = self._sample()
+            return super().poll(timeout)
+
+    vehicle = Lossy(trim_on_reference(PaperTrajectory().sample(0.0)), n_samples=60)
+    loop = FlightLoop(vehicle, paper_params(), Truncated(PaperTrajectory(), 60 / RATE_HZ),
+                      LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True), gcs=FakeGcs())
+    summary = loop.run()
+    assert summary["resent_answers"] == 1 and summary["steps"] == 60 and summary["end"] == "completed"
+    answers_30 = [c for c in vehicle.commands if c[0] == 30 * PERIOD_US]
+    assert len(answers_30) == 1 and answers_30[0][1] == list(vehicle.lost[-1].controls[:4])
+
+
+def test_hold_stops_the_mission_where_it_is_and_resume_continues_it_from_there():
+    refs = {}
+
+    def hook(loop, s):
+        k = s.time_usec // PERIOD_US
+        if k == 100:
+            assert loop.request("hold") == (True, "holding")
+        if k == 200:
+            assert loop.request("mission_start") == (True, "flying the mission")
+        if loop.trajectory is not None:
+            refs[k] = loop.trajectory.sample((s.time_usec - loop.t0_usec) * 1e-6)
+
+    loop, vehicle, gcs, summary = fly(steps=300, hook=hook, samples=450)  # resumed: ends 100 steps later
+    paper = PaperTrajectory()
+    held = {refs[k].position for k in range(101, 200)}
+    assert len(held) == 1  # one point, at rest
+    assert refs[250].position == pytest.approx(paper.sample(150 / RATE_HZ).position)  # 100 steps held
+    assert [new for _, new, _ in loop.modes.history] == [Mode.MISSION, Mode.HOLD, Mode.MISSION, Mode.DISARMED]
+    assert summary["steps"] == 400 and summary["end"] == "completed"
+    assert any("mission -> hold" in text for _, text in gcs.texts)
+    assert summary["rmse_position"] < 0.1
