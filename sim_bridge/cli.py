@@ -24,7 +24,7 @@ from flightctl.params import ParamError, ParamSet
 from flightctl.trajectory import PaperTrajectory
 
 from .endpoint import STARTS, EndpointConfig, VehicleEndpoint, initial_state
-from .param_decls import WIND_CODES, default_sim_params
+from .param_decls import WIND_CODES, default_sim_params, sensor_preset_params
 from .runner import control_divider
 from .simulation import Simulation
 
@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="wind model (SIM_WIND; default paper, the shear wind of eq 37)")
     ap.add_argument("--noise", action="store_true",
                     help="band-limited white process noise on the accelerations (SIM_NOISE_EN=1)")
+    ap.add_argument("--sensors", choices=("ideal", "light", "typical"),
+                    help="measurement model of an estimator's output (SIM_EP_*, SIM_GYR_*, SIM_SNS_DELAY; "
+                         "default: as the parameters say, ideal)")
     ap.add_argument("--seed", type=int, metavar="N", help="seed of every random process (SIM_SEED)")
     ap.add_argument("--duration", type=float, default=50.0, metavar="S",
                     help="simulated seconds to fly (default 50, the paper's flight)")
@@ -101,6 +104,8 @@ def sim_param_set_from_args(args) -> ParamSet:
         overrides["SIM_WIND"] = WIND_CODES[args.wind]
     if args.noise:
         overrides["SIM_NOISE_EN"] = 1
+    if args.sensors is not None:
+        overrides.update(sensor_preset_params(args.sensors))
     if args.seed is not None:
         overrides["SIM_SEED"] = args.seed
     if args.frame is not None:
