@@ -86,6 +86,10 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _int("TRN_CL_EN", 1, 0, 1, "-", "Composite learning: the k3 s_D terms of eq 26, 28 on (1)"),
     _int("TRN_SAT_FRZ", 1, 0, 1, "-",
          "Freeze W, eta and the integral while the tilt clamp acts or a rotor saturates (1)"),
+    _real("TRN_RATE_HZ", 500.0, 50.0, 4000.0, "Hz",
+          "Rate of the translational NN + DO (LOOP_RATE_HZ / TRN_RATE_HZ, rounded, is its divider)",
+          "The outer loop (7.5 rad/s) runs on an integer divider of the control rate, as position"
+          " loops do; the command filter and the attitude loop run at the full control rate."),
     _real("TRN_FLT_BW", 20.0, 1.0, 200.0, "rad/s",
           "Bandwidth of the critically damped command filter before the attitude loop"),
     _int("TRN_HIDDEN", 20, 1, 200, "-", "Hidden sigmoid units of the translational ELM", reboot=True),

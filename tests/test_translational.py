@@ -137,9 +137,26 @@ def test_quad_controller_freezes_the_outer_loop_after_rotor_saturation():
     # a large attitude error saturates the rotors (k1 = 200); the next outer step is frozen
     tilted = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), euler_to_quat(0.3, 0.0, 0.0), (0.0,) * 3)
     assert ctrl.step(tilted, 0.001, DT).saturated
-    ctrl.step(tilted, 0.002, DT)
+    for k in range(ctrl._trn_divider):                            # up to the outer loop's next step
+        ctrl.step(tilted, 0.002 + k * DT, DT)
     assert ctrl.trans.status.frozen and not ctrl.trans.status.saturated
     assert ctrl.trans.eta == [0.0, 0.0] and ctrl.trans.error_integral == [0.0, 0.0]
+
+
+@pytest.mark.parametrize("loop_hz, trn_hz, divider", [(1000.0, 500.0, 2), (1000.0, 250.0, 4),
+                                                      (250.0, 500.0, 1), (1000.0, 1000.0, 1)])
+def test_outer_loop_runs_on_a_divider_of_the_control_rate(loop_hz, trn_hz, divider):
+    """TRN_RATE_HZ: the NN + DO steps every divider-th control step with dt = divider / rate and
+    its command is held; the filter (and so the attitude reference) moves at every step."""
+    dt = 1.0 / loop_hz
+    ctrl = QuadController(declared(LOOP_RATE_HZ=loop_hz, TRN_RATE_HZ=trn_hz), PaperTrajectory())
+    calls = []
+    step = ctrl.trans.step
+    ctrl.trans.step = lambda *a, **kw: calls.append(a[5]) or step(*a, **kw)
+    m = Measurement((0.72, 0.02, 8.0), (0.45, -0.6, 0.0), euler_to_quat(0.0, 0.03, 0.0), (0.0,) * 3)
+    thetas = [ctrl.step(m, k * dt, dt).attitude_reference.xi[2] for k in range(4 * divider)]
+    assert calls == [pytest.approx(divider * dt)] * 4
+    assert len(set(thetas)) == len(thetas)
 
 
 # --- the command filter ---------------------------------------------------------------------------

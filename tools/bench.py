@@ -124,7 +124,7 @@ def bench_echo_floor(count: int = 3000) -> dict:
         samples = []
         for k in range(count):
             t_usec = k * 1000
-            sensor = mav.hil_sensor_encode(t_usec, *([0.0] * 14), 0x1FFF, 0)
+            sensor = mav.hil_sensor_encode(t_usec, *([0.0] * 13), 0x1FFF, 0)
             state = mav.hil_state_quaternion_encode(t_usec, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
             odom = mav.odometry_encode(t_usec, 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
                                        [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20, 0, 0, 0)

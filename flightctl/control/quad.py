@@ -128,6 +128,10 @@ class QuadController:
                                           n_hidden=int(self.params["TRN_HIDDEN"]),
                                           seed=int(self.params["TRN_SEED"]))
         self.translational = bool(self.params["TRN_EN"])
+        self._trn_divider = self._translational_divider(self.params)
+        self._trn_phase = 0            # control steps since the outer loop last ran
+        self._trn_command = (0.0, 0.0)
+        self._trn_saturated = False    # a rotor saturated (or a freeze) since it last ran
         self._yaw = None
         self.rejected_measurements = 0
         self._last_output: ControlOutput | None = None
@@ -150,6 +154,7 @@ class QuadController:
         self.guidance.gains = self._guidance_gains()
         self.trans.set_gains(trn_gains_from_params(new))
         self.command_filter.set_bandwidth(float(new["TRN_FLT_BW"]))
+        self._trn_divider = self._translational_divider(new)
         translational = bool(new["TRN_EN"])
         if translational != self.translational:  # a mode change: the new outer loop starts fresh
             self._reset_translational()
@@ -165,6 +170,13 @@ class QuadController:
         """The next step starts the observer on the measured state and the filter on the command."""
         self.trans.reset(u_prev=self.trans_model.trim_input())
         self.command_filter.reset()
+        self._trn_phase = 0
+        self._trn_saturated = False
+
+    @staticmethod
+    def _translational_divider(params) -> int:
+        """Control steps per step of the translational NN + DO (TRN_RATE_HZ, at least 1)."""
+        return max(1, round(float(params["LOOP_RATE_HZ"]) / float(params["TRN_RATE_HZ"])))
 
     def _continuous_yaw(self, psi: float) -> float:
         """Unwrap the measured yaw so the error never sees the +-pi seam."""
@@ -208,8 +220,11 @@ class QuadController:
                               dt: float, freeze: bool = False) -> AttitudeReference:
         """x, y by the translational NN + DO (eq 25 with F = 0, B = I), then the command filter.
 
-        Adaptation freezes while the tilt clamp acts (the model's saturation) or while a rotor
-        saturated on the previous step (the inner loop's, seen from here as an external limit)."""
+        The NN + DO runs every ``TRN_RATE_HZ`` divider-th control step (500 Hz of 1 kHz by
+        default) and its command is held in between; the filter runs at every control step.
+        Adaptation freezes while the tilt clamp acts (the model's saturation) or when a rotor
+        saturated since the outer loop last ran (the inner loop's limit, seen from here as an
+        external one), or when the flight loop asks (``freeze``)."""
         p, v = measurement.position, measurement.velocity
         rp, rv, ra = reference.position, reference.velocity, reference.acceleration
         vertical = vertical_specific_force(ra[2])
@@ -223,8 +238,14 @@ class QuadController:
             last = self._last_output
             a0 = last.attitude_reference.acceleration if last is not None else ra
             f.reset((a0[0], a0[1]), (reference.jerk[0], reference.jerk[1]))
-        command = self.trans.step((p[0], p[1]), (v[0], v[1]), (rp[0], rp[1]), (rv[0], rv[1]),
-                                  (ra[0], ra[1]), dt, freeze=self.inner.status.saturated or freeze)
+        self._trn_saturated = self._trn_saturated or self.inner.status.saturated or freeze
+        if self._trn_phase == 0:  # the outer loop's step, covering the next divider control steps
+            self._trn_command = self.trans.step(
+                (p[0], p[1]), (v[0], v[1]), (rp[0], rp[1]), (rv[0], rv[1]), (ra[0], ra[1]),
+                dt * self._trn_divider, freeze=self._trn_saturated)
+            self._trn_saturated = False
+        self._trn_phase = (self._trn_phase + 1) % self._trn_divider
+        command = self._trn_command
         (ax, ay), jerk, snap = f.step(command, limit, dt)
         return attitude_reference(reference, ax, ay, vertical, psi, jerk, snap,
                                   self.trans.status.saturated)
