@@ -5,18 +5,12 @@ defaults are our best tuning; ``params/paper.params`` holds the paper's Table 1-
 """
 from __future__ import annotations
 
-from flightctl.params import Param, ParamSet
+from flightctl.params import ParamSet
+from flightctl.params import int_param as _int
+from flightctl.params import real_param as _real
 
 CHANNEL_NAMES = {"Z": "z", "PHI": "roll phi", "THE": "pitch theta", "PSI": "yaw psi"}
 AXIS_NAMES = {"X": "x (north)", "Y": "y (west)"}
-
-
-def _real(name, default, lo, hi, unit, short, long="", reboot=False):
-    return Param(name, "REAL32", default, lo, hi, unit, short, long, reboot_required=reboot)
-
-
-def _int(name, default, lo, hi, unit, short, long="", reboot=False):
-    return Param(name, "INT32", default, lo, hi, unit, short, long, reboot_required=reboot)
 
 
 def _per_channel(prefix, defaults, lo, hi, unit, what, eq):

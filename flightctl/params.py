@@ -150,6 +150,16 @@ class Param:
         return value
 
 
+def real_param(name, default, lo, hi, unit, short, long="", reboot=False) -> "Param":
+    """A REAL32 declaration, in the order a declaration table reads: name, default, min, max, unit, text."""
+    return Param(name, "REAL32", default, lo, hi, unit, short, long, reboot_required=reboot)
+
+
+def int_param(name, default, lo, hi, unit, short, long="", reboot=False) -> "Param":
+    """An INT32 declaration (values travel as floats on MAVLink: keep them below 2**24)."""
+    return Param(name, "INT32", default, lo, hi, unit, short, long, reboot_required=reboot)
+
+
 class ParamSet:
     """Current values of a sequence of declarations, starting at the defaults.
 

@@ -4,17 +4,11 @@ flightctl never sees these names: the controller has its own nominal model (VEH_
 """
 from __future__ import annotations
 
-from flightctl.params import Param, ParamSet
+from flightctl.params import ParamSet
+from flightctl.params import int_param as _int
+from flightctl.params import real_param as _real
 
 from .wind import WIND_MODELS
-
-
-def _real(name, default, lo, hi, unit, short, long="", reboot=False):
-    return Param(name, "REAL32", default, lo, hi, unit, short, long, reboot_required=reboot)
-
-
-def _int(name, default, lo, hi, unit, short, long="", reboot=False):
-    return Param(name, "INT32", default, lo, hi, unit, short, long, reboot_required=reboot)
 
 
 WIND_CODES = {name: i for i, name in enumerate(WIND_MODELS)}
