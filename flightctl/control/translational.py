@@ -60,8 +60,9 @@ class TranslationalModel:
     part (u = v): the lag is left to the filter's bandwidth margin.
 
     The network sees the velocity only (rotor drag is c T/m times the air-relative velocity,
-    eq 11, and T/m stays near g); the previous command is not an input, because through
-    Delta_hat it closes a fast loop u -> mu -> u that the learning turns unstable.
+    eq 11, and T/m stays near g).  The previous command as a further input (as the inner loop
+    has it) made a first version, whose observer integrated the unfiltered command, diverge;
+    with this observer it is harmless but measured no better.
     """
 
     network_input_scale = (2.0, 2.0)  # v_x, v_y [m/s]
