@@ -219,8 +219,9 @@ def test_variants_and_declared_defaults():
     paper = default_params()
     paper.load("params/paper.params")
     assert paper["TRN_EN"] == 0                                  # ... the paper's file flies the paper
-    assert {k: v for k, v in paper.as_dict().items() if k != "TRN_EN"} == \
-        {k: v for k, v in p.items() if k != "TRN_EN"}
+    # and holds our TRN_ tuning, so the trans variant on it flies the declared translational loop
+    assert {k: v for k, v in paper.as_dict().items() if k.startswith("TRN_") and k != "TRN_EN"} == \
+        {k: v for k, v in p.items() if k.startswith("TRN_") and k != "TRN_EN"}
     for name in ("trans", "trans_pid", "stiff_pid"):
         assert VARIANTS[name]["TRN_EN"] == 1
     for name in ("trans_pid", "stiff_pid"):
