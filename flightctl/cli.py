@@ -138,14 +138,17 @@ def print_summary(summary: dict) -> None:
 def _signing_key(args):
     if not args.signing_key:
         return None
-    from flightctl.link import load_signing_key
+    from flightctl.signing import load_signing_key
     return load_signing_key(args.signing_key)
 
 
 def fly(args) -> int:
+    from flightctl.control.quad import translational_divider
     from flightctl.link import LinkError, MavLink
-    from flightctl.loop import AtStart, FlightLoop, LoopOptions, Truncated
+    from flightctl.loop import FlightLoop, LoopOptions
+    from flightctl.missions import AtStart, Truncated
     from flightctl.trajectory import make_trajectory
+    from flightctl.vehicle_io import MavlinkVehicle
 
     params = default_params()
     try:
@@ -166,6 +169,12 @@ def fly(args) -> int:
         print(f"flightctl: {exc}", file=sys.stderr)
         return 2
     rate = args.rate or (LOCKSTEP_RATE_HZ if args.lockstep else float(params["LOOP_RATE_HZ"]))
+    try:  # the rate flown is the rate the controller is told, and the one a ground station reads
+        params.set("LOOP_RATE_HZ", rate)
+        translational_divider(rate, params["TRN_RATE_HZ"])
+    except (ParamError, ValueError) as exc:
+        print(f"flightctl: control rate {rate:g} Hz: {exc}", file=sys.stderr)
+        return 2
     if args.udp is None and args.tcp is None:
         args.udp = 14550
     sim = _start_sim(args, rate) if args.with_sim else None
@@ -201,9 +210,9 @@ def fly(args) -> int:
         alive = None
         if sim is not None:
             alive = lambda: None if sim.poll() is None else f"sim_bridge exited with status {sim.returncode}: vehicle lost"  # noqa: E731
-        loop = FlightLoop(link, params.as_dict(), mission,
+        loop = FlightLoop(MavlinkVehicle(link, args.lockstep, alive), params.as_dict(), mission,
                           LoopOptions(lockstep=args.lockstep, rate_hz=rate, quiet=args.quiet,
-                                      auto_arm=not args.no_auto_arm), gcs=gcs, log=log, vehicle_alive=alive)
+                                      auto_arm=not args.no_auto_arm), gcs=gcs, log=log)
 
         def on_signal(signum, frame):  # only a flag: the loop acts on it at its next iteration
             signals.append(signum)
@@ -252,7 +261,7 @@ def main(argv=None) -> int:
     if argv and argv[0] == "campaign":
         # campaigns fly the simulator in process; flightctl never imports the true plant, so it
         # hands over to sim_bridge's campaign runner as a separate program (as --with-sim does)
-        os.execv(sys.executable, [sys.executable, "-m", "sim_bridge.campaign", *argv[1:]])
+        os.execv(sys.executable, [sys.executable, "-m", "sim_bridge.harness.campaign", *argv[1:]])
     args = build_parser().parse_args(argv)
     return fly(args)
 

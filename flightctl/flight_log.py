@@ -10,11 +10,15 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+INNER_SIGNALS = ("xi_hat", "s", "s_d", "delta_hat", "d_hat")
+TRN_SIGNALS = ("trn_e_d", "trn_s", "trn_s_d", "trn_delta_hat", "trn_d_hat")  # the translational NN + DO
 CSV_COLUMNS = (
     ["t", "time_usec", "x", "y", "z", "x_ref", "y_ref", "z_ref"]
-    + [f"{name}_{c}" for name in ("xi", "xi_des", "xi_hat", "s", "s_d", "delta_hat", "d_hat")
-       for c in ("z", "phi", "theta", "psi")]
-    + ["w_norm", "t1", "t2", "t3", "t4", "u1", "u2", "u3", "u4", "saturated", "latency_us"])
+    + [f"{name}_{c}" for name in ("xi", "xi_des") + INNER_SIGNALS for c in ("z", "phi", "theta", "psi")]
+    + ["w_norm"]
+    + [f"{name}_{a}" for name in TRN_SIGNALS for a in ("x", "y")]
+    + ["trn_w_norm", "t1", "t2", "t3", "t4", "u1", "u2", "u3", "u4", "saturated", "latency_us"])
+NAN4, NAN2 = ("nan",) * 4, ("nan",) * 2
 
 
 class FlightLog:
@@ -30,13 +34,24 @@ class FlightLog:
         self._csv.writerow(CSV_COLUMNS)
 
     def write_step(self, t, sample, out, controller, commands, latency_us) -> None:
-        st = controller.inner.status
+        """One row: the state, the references and the controller's status() (NaN for a part the
+        controller does not have: no NN + DO in the PID baseline, no translational loop with TRN_EN 0)."""
+        status = controller.status()
         p = sample.measurement.position
-        xi_hat = [a + b for a, b in zip(out.xi, st.observer_error)]
+        st, trn = status.inner, status.translational
+        if st is not None and st.observer_error:
+            inner = [*(a + b for a, b in zip(out.xi, st.observer_error)), *st.filtered_error,
+                     *st.filtered_observer_error, *st.nn_estimate, *st.disturbance_estimate, st.weight_norm]
+        else:
+            inner = [*NAN4 * len(INNER_SIGNALS), "nan"]
+        if trn is not None and trn.observer_error:
+            outer = [*trn.observer_error, *trn.filtered_error, *trn.filtered_observer_error, *trn.nn_estimate,
+                     *trn.disturbance_estimate, trn.weight_norm]
+        else:
+            outer = [*NAN2 * len(TRN_SIGNALS), "nan"]
         self._csv.writerow([
             f"{t:.6f}", sample.time_usec, *p, *out.reference.position, *out.xi,
-            *out.attitude_reference.xi, *xi_hat, *st.filtered_error, *st.filtered_observer_error,
-            *st.nn_estimate, *st.disturbance_estimate, controller.inner.weight_norm(),
+            *out.attitude_reference.xi, *inner, *outer,
             *out.thrusts, *commands, int(out.saturated), f"{latency_us:.1f}"])
 
     def note(self, text: str) -> None:

@@ -313,8 +313,7 @@ class GroundStation(GcsPort):
         """Control functions present; enabled while armed; unhealthy if the estimates went
         non-finite.  No battery model (unknown values); CPU load is not measured (0)."""
         healthy = CONTROL_SENSORS
-        inner = loop.controller.inner if loop.controller is not None else None
-        if inner is not None and not all(map(math.isfinite, [inner.weight_norm(), *inner.status.disturbance_estimate])):
+        if loop.controller is not None and not loop.controller.state_is_finite():
             healthy = 0
         dropped = sum(self.link.dropped.values())
         total = dropped + self.received + sum(self.ignored.values())
@@ -383,18 +382,25 @@ class GroundStation(GcsPort):
         return self.link.mav.named_value_float_encode(self._time_ms(loop), name.encode("ascii"), float(value))
 
     def _build_controller(self, loop) -> list:
-        """D_hat (DHAT_*), Delta_hat (NN_*), observer error e_D (ED_*) per channel, |W| (W_NORM)."""
+        """The controller's status(): D_hat (DHAT_*), Delta_hat (NN_*), observer error e_D (ED_*)
+        per channel and |W| (W_NORM) of the inner NN + DO; D_hat (TDHAT_X/Y) and |W| (TW_NORM) of
+        the translational one while it flies."""
         if loop.controller is None:
             return []
-        inner = loop.controller.inner
-        status = inner.status
+        status = loop.controller.status()
         out = []
-        for prefix, values in (("DHAT", status.disturbance_estimate), ("NN", status.nn_estimate),
-                               ("ED", status.observer_error)):
-            out += [self._named(loop, f"{prefix}_{c}", v) for c, v in zip(CHANNELS, values)]
+        inner, trn = status.inner, status.translational
+        if inner is not None:
+            for prefix, values in (("DHAT", inner.disturbance_estimate), ("NN", inner.nn_estimate),
+                                   ("ED", inner.observer_error)):
+                out += [self._named(loop, f"{prefix}_{c}", v) for c, v in zip(CHANNELS, values)]
         if not out:
-            return []  # before the controller's first step
-        return out + [self._named(loop, "W_NORM", inner.weight_norm())]
+            return []  # before the controller's first step, or a controller without an NN + DO
+        out.append(self._named(loop, "W_NORM", inner.weight_norm))
+        if trn is not None and trn.disturbance_estimate:
+            out += [self._named(loop, f"TDHAT_{a}", v) for a, v in zip("XY", trn.disturbance_estimate)]
+            out.append(self._named(loop, "TW_NORM", trn.weight_norm))
+        return out
 
     def _build_latency(self, loop) -> list:
         """State-in to command-out latency (us) percentiles, and missed deadlines."""

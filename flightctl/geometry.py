@@ -42,3 +42,19 @@ def allocation_matrix(geometry: RotorGeometry, yaw_moment_coeff: float) -> tuple
             tuple(y for _, y in geometry.positions),
             tuple(-x for x, _ in geometry.positions),
             tuple(s * yaw_moment_coeff for s in geometry.yaw_sign))
+
+
+def rotor_command(thrust_n: float, thrust_max_n: float) -> float:
+    """The motor curve (docs/mavlink.md, "Motor command"): T = T_max u^2, so u = sqrt(T / T_max),
+    clipped to [0, 1] (a non-finite or negative thrust gives 0).  The normalised command is what
+    HIL_ACTUATOR_CONTROLS carries."""
+    if not thrust_n > 0.0:  # also NaN
+        return 0.0
+    if thrust_n >= thrust_max_n:
+        return 1.0
+    return math.sqrt(thrust_n / thrust_max_n)
+
+
+def rotor_thrust(command: float, thrust_max_n: float) -> float:
+    """The inverse of :func:`rotor_command`: T = T_max u^2 for u in [0, 1]."""
+    return thrust_max_n * command * command

@@ -7,19 +7,23 @@ body rate is beyond the gyro range FS_GYRO_MAX, its position or velocity is beyo
 sample by more than FS_POS_JUMP beyond what the velocity explains.  Each rejection is counted by
 reason in :attr:`SampleGuard.rejected`.
 
-Controller: :func:`controller_state_finite` looks at every state of the controller (observer,
-integrals, weights, eta, and the output of the step); the flight loop resets the adaptive parts
-and repeats the step when it fails, which after the reset is the PID baseline (W = 0, eta = 0,
-the observer on the measured state: Delta_hat = D_hat = 0, the integral restarting at zero).
-
-Out: :func:`safe_commands` makes every rotor command finite and in [0, 1];
-:func:`hover_commands` are the equal commands of the state-loss failsafe.
+Controller: :func:`guarded_step` is the controller's step as every way of flying takes it (the
+MAVLink flight loop and the in-process harness alike, through flightctl.loop.FlightLoop): when
+:func:`controller_state_finite` fails (a state of the controller, or the step's output, not
+finite) it resets the adaptive parts and repeats the step, which after the reset is the PID
+baseline (W = 0, eta = 0, the observer on the measured state: Delta_hat = D_hat = 0, the integral
+restarting at zero); if that fails too, equal hover commands.  Then :func:`safe_commands` makes
+every rotor command finite and in [0, 1].  :func:`hover_commands` are also the equal commands of
+the state-loss failsafe.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
+from flightctl.control.types import measurement_problem
+from flightctl.geometry import rotor_command
 
 POSITION_LIMIT_M = 1.0e5      # farther from the local origin than any flight of this vehicle
 VELOCITY_LIMIT_MPS = 100.0    # faster than any flight of this vehicle
@@ -45,32 +49,36 @@ class SampleGuard:
     def check(self, sample) -> str:
         """'' and the sample accepted (quaternion normalised in place), or the reason it is not."""
         m = sample.measurement
-        px, py, pz = m.position
-        vx, vy, vz = m.velocity
-        qw, qx, qy, qz = m.quaternion
-        wx, wy, wz = m.rates
-        # a NaN or an inf anywhere makes the sum non-finite
-        if not math.isfinite(px + py + pz + vx + vy + vz + qw + qx + qy + qz + wx + wy + wz):
-            return self._refuse("non_finite")
         p = self.params
-        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if abs(qn - 1.0) > p["FS_Q_TOL"]:
-            return self._refuse("quaternion")
-        if max(abs(wx), abs(wy), abs(wz)) > p["FS_GYRO_MAX"]:
+        problem = measurement_problem(m, p["FS_Q_TOL"])  # the one validity rule (control.types)
+        if problem:
+            return self._refuse(problem)
+        position, velocity = m.position, m.velocity
+        wx, wy, wz = m.rates
+        gyro_max = p["FS_GYRO_MAX"]
+        if not (-gyro_max <= wx <= gyro_max and -gyro_max <= wy <= gyro_max and -gyro_max <= wz <= gyro_max):
             return self._refuse("rate_range")
-        if max(abs(px), abs(py), abs(pz)) > POSITION_LIMIT_M:
+        px, py, pz = position
+        if not (-POSITION_LIMIT_M <= px <= POSITION_LIMIT_M and -POSITION_LIMIT_M <= py <= POSITION_LIMIT_M
+                and -POSITION_LIMIT_M <= pz <= POSITION_LIMIT_M):
             return self._refuse("position_range")
-        if max(abs(vx), abs(vy), abs(vz)) > VELOCITY_LIMIT_MPS:
+        vx, vy, vz = velocity
+        if not (-VELOCITY_LIMIT_MPS <= vx <= VELOCITY_LIMIT_MPS and -VELOCITY_LIMIT_MPS <= vy <= VELOCITY_LIMIT_MPS
+                and -VELOCITY_LIMIT_MPS <= vz <= VELOCITY_LIMIT_MPS):
             return self._refuse("velocity_range")
-        if self._last is not None:
-            t_last, p_last, v_last = self._last
+        last = self._last
+        if last is not None:
+            t_last, p_last, v_last = last
             gap_s = max(sample.time_usec - t_last, 0) * 1e-6
             allowed = p["FS_POS_JUMP"] + math.hypot(*v_last) * gap_s
-            if math.dist(m.position, p_last) > allowed:
+            if math.dist(position, p_last) > allowed:
                 return self._refuse("position_jump")
-        if qn != 1.0:
+        qw, qx, qy, qz = m.quaternion
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        if n2 != 1.0:
+            qn = math.sqrt(n2)
             m.quaternion = (qw / qn, qx / qn, qy / qn, qz / qn)
-        self._last = (sample.time_usec, m.position, m.velocity)
+        self._last = (sample.time_usec, position, velocity)
         return ""
 
     def _refuse(self, reason: str) -> str:
@@ -78,25 +86,49 @@ class SampleGuard:
         return reason
 
 
-def _all_finite(values) -> bool:
-    return math.isfinite(sum(values))  # a NaN or an inf anywhere makes the sum non-finite
-
-
 def controller_state_finite(controller, out) -> bool:
-    """Every state of the controller and the step's output finite."""
-    if not (_all_finite(out.thrusts) and _all_finite(out.rotor_commands)
-            and _all_finite(out.attitude_reference.xi)):
-        return False
-    for part in ("inner", "trans"):
-        ndo = getattr(controller, part, None)
-        if ndo is not None and not ndo.state_is_finite():
-            return False
-    return True
+    """Every state of the controller (its own ``state_is_finite``) and the step's output finite."""
+    return (math.isfinite(sum(out.thrusts) + sum(out.rotor_commands) + sum(out.attitude_reference.xi))
+            and controller.state_is_finite())
+
+
+@dataclass(slots=True)
+class StepFlags:
+    """What the guards did in one step (counted by the flight loop)."""
+
+    numeric_reset: bool = False   # a non-finite state: adaptive parts reset, step repeated
+    hover_fallback: bool = False  # still not finite after the reset: equal hover commands
+    clamped: bool = False         # a rotor command was not finite or outside [0, 1]
+
+
+def guarded_step(controller, measurement, reference, dt: float, freeze: bool, params):
+    """(output, rotor commands, StepFlags or None) of one controller step with the numerical
+    guards of the module docstring: None when no guard acted (the common case, no allocation).
+    The commands are finite and in [0, 1] whatever the controller did."""
+    flags = None
+    out = controller.step(measurement, reference, dt, freeze)
+    if not controller_state_finite(controller, out):
+        flags = StepFlags(numeric_reset=True)
+        controller.reset()
+        out = controller.step(measurement, reference, dt, freeze)
+        if not controller_state_finite(controller, out):
+            flags.hover_fallback = True
+            controller.reset()
+            out.rotor_commands = hover_commands(params)
+    commands, clamped = safe_commands(out.rotor_commands)
+    if clamped:
+        flags = flags or StepFlags()
+        flags.clamped = True
+    return out, commands, flags
 
 
 def safe_commands(commands) -> tuple[list[float], bool]:
     """(commands finite and in [0, 1], whether any had to be changed): NaN -> 0, clipped."""
-    if all(0.0 <= u <= 1.0 for u in commands):  # the common case; a NaN fails the comparison
+    if len(commands) == 4:  # the common case, unrolled; a NaN fails every comparison
+        u0, u1, u2, u3 = commands
+        if 0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0 and 0.0 <= u3 <= 1.0:
+            return [float(u0), float(u1), float(u2), float(u3)], False
+    elif all(0.0 <= u <= 1.0 for u in commands):
         return [float(u) for u in commands], False
     out = []
     for u in commands:
@@ -109,5 +141,4 @@ def hover_commands(params, fraction: float = 1.0, n_rotors: int = 4) -> list[flo
     """Equal rotor commands giving ``fraction`` of the nominal hover thrust (VEH_MASS g in total):
     zero torque, so the vehicle keeps the attitude it had (there is no state to correct it with)."""
     thrust = fraction * float(params["VEH_MASS"]) * GRAVITY_MPS2 / n_rotors
-    u = math.sqrt(min(max(thrust / float(params["MOT_T_MAX"]), 0.0), 1.0))
-    return [u] * n_rotors
+    return [rotor_command(thrust, float(params["MOT_T_MAX"]))] * n_rotors

@@ -35,9 +35,8 @@ Signing (:meth:`MavLink.enable_signing`, pymavlink's implementation): unsigned, 
 replayed packets (timestamp not newer than the last of their stream) count as ``bad_signature``.
 pymavlink records a stream's timestamp before it checks the signature, so one forged packet with
 a far-future timestamp would lock the real sender out; a datagram that brought only rejected
-signatures therefore leaves the stream timestamps as they were.  ``load_signing_key`` (from
-:mod:`flightctl.signing`, re-exported here) reads a key file and refuses one that group or others
-may read.
+signatures therefore leaves the stream timestamps as they were.  Key files are read by
+:func:`flightctl.signing.load_signing_key`.
 """
 from __future__ import annotations
 
@@ -252,6 +251,10 @@ class MavLink:
     @property
     def source_component(self) -> int:
         return self.mav.srcComponent
+
+    def describe(self) -> str:
+        """For messages to a user: e.g. 'UDP client -> 127.0.0.1:14550'."""
+        return self._description
 
     def __repr__(self) -> str:
         peer = f"{self._peer[0]}:{self._peer[1]}" if self._peer else "no peer yet"
@@ -520,5 +523,3 @@ class MavLink:
     def __exit__(self, *exc) -> None:
         self.close()
 
-
-from flightctl.signing import KEY_BYTES, load_signing_key  # noqa: E402,F401  (re-exported)

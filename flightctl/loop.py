@@ -1,26 +1,33 @@
-"""The flight loop: the edge between MAVLink and the pure controller.
+"""The flight loop: one flight step for every way of flying, over a transport.
 
-One reader drains the link every iteration, stamps every message on receipt (the link does),
-dispatches by type and keeps the newest state sample that passes the guards (flightctl.guards);
-the controller acts on each new sample exactly once and answers it with one
-HIL_ACTUATOR_CONTROLS echoing its time_usec (DESIGN.md 4).  In lockstep the simulator waits for
-that answer; in real time it steps on its own clock and the loop measures how late the answer was.
+:class:`FlightLoop` flies a vehicle through a transport (flightctl.transport): over MAVLink
+(:class:`flightctl.vehicle_io.MavlinkVehicle`, what ``flightctl`` flies) or in process
+(``sim_bridge.harness``, what the reproduction, the campaigns and the realistic-sensor figures
+fly).  Both go through the same code from "a state sample arrived" to "rotor commands leave":
 
-The flight mode is the mode machine's (flightctl.modes); the loop gives it the facts, carries out
-each transition (trajectory, controller reset, motors) and reports it: events log, STATUSTEXT,
-stderr.  Watchdogs run on the wall clock in both modes: in lockstep no state means no simulated
-time either, so the samples' clock cannot time its own loss.
+1. the transport's samples newer than the last one acted on; the input guard
+   (flightctl.guards.SampleGuard) keeps the newest acceptable one;
+2. ``dt`` from the samples' own clock, clamped; the setpoint sampled once from what the current
+   mode flies (a Reference, handed to the controller);
+3. the guarded controller step (flightctl.guards.guarded_step): adaptation frozen while the
+   vehicle is on the ground or not flying, a non-finite state reset, the commands made finite and
+   in [0, 1];
+4. the mode machine (flightctl.modes) after the step: takeoff done, mission or landing ended;
+   motors at zero unless flying;
+5. one answer per sample (the transport), statistics, the log and the step observers.
+
+The flight mode is the mode machine's; the loop gives it the facts, carries out each transition
+(trajectory, controller reset, motors) and reports it: events log, STATUSTEXT, stderr.  Watchdogs
+run on the transport's clock (wall clock over MAVLink, simulated time in process):
 
 - state: no accepted sample for FS_STATE_T -> the mode machine's state-loss decision; in
   FAILSAFE the loop sends, at the control rate, equal rotor commands at hover thrust for FS_HOLD_T
   and then FS_DESC_THR of it (time_usec: the last sample's, so a real-time simulator applies them
   and still takes the answers to its next samples);
-  no sample for FS_LOST_T (or ``vehicle_alive`` says the simulator exited) -> motors to zero, the
+  no sample for FS_LOST_T (or the transport says the vehicle is gone) -> motors to zero, the
   loop ends with ``vehicle_lost``.
 - ground station: no HEARTBEAT from the admitted GCS for FS_GCS_T -> FS_GCS_ACT.
 - :meth:`FlightLoop.request_stop` (SIGINT/SIGTERM): FS_TERM_ACT.
-
-Samples in and commands out go through flightctl.vehicle_io (guards, stale and re-sent samples).
 """
 from __future__ import annotations
 
@@ -31,14 +38,11 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 from flightctl.control.quad import QuadController
-from flightctl.guards import controller_state_finite, hover_commands, safe_commands
+from flightctl.guards import SampleGuard, guarded_step, hover_commands
 from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
-from flightctl.missions import (TAKEOFF_TIME_S, AtStart, HoldHere, LandHere, Shifted, TakeoffThen,  # noqa: F401
-                                Truncated, prepare, resolve_at_start, takeoff_trajectory)
-from flightctl.modes import (AIRBORNE_HEIGHT_M, FLYING, Facts, Mode, ModeMachine, level_and_still,  # noqa: F401
-                             parameter_problems)
-from flightctl.vehicle_io import VehicleIO
+from flightctl.missions import TAKEOFF_TIME_S, HoldHere, LandHere, Shifted, prepare, resolve_at_start, takeoff_trajectory
+from flightctl.modes import AIRBORNE_HEIGHT_M, Facts, Mode, ModeMachine, level_and_still, parameter_problems
 
 VEHICLE_WAIT_S = 15.0       # how long to wait for the vehicle at start
 HEARTBEAT_PERIOD_S = 1.0
@@ -50,35 +54,53 @@ SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV
 ZERO4 = [0.0, 0.0, 0.0, 0.0]
 
 
-class VehicleLost(RuntimeError):
-    pass
-
-
 @dataclass
 class LoopOptions:
     lockstep: bool = False
-    rate_hz: float = 1000.0          # nominal sample rate (dt of the first step, deadline)
+    rate_hz: float = 1000.0          # the control rate flown (dt of the first step, deadline)
     quiet: bool = False
     artificial_delay_s: float = 0.0  # test hook: extra compute time per step
     auto_arm: bool = True            # ground start: arm and take off at the first sample
+    progress_period_s: float = 5.0   # stderr progress line every this many flight seconds
+    prepare: bool = True             # pay the takeoff climb's one-off cost (scipy) before the first sample
+
+
+def default_controller(params):
+    """The NN + DO controller of the parameters (flightctl.control.quad)."""
+    return QuadController(params)
 
 
 class FlightLoop:
-    def __init__(self, link, params, mission, options: LoopOptions, gcs=None, log=None,
-                 vehicle_alive: Optional[Callable[[], Optional[str]]] = None):
-        self.link, self.params, self.mission, self.options = link, dict(params), mission, options
-        self.gcs, self.log, self.vehicle_alive = gcs, log, vehicle_alive
+    """Flies ``mission`` over ``transport`` with the controller ``controller_factory(params)``
+    builds at the first sample (the NN + DO by default).  ``params`` is a mapping of flightctl's
+    parameters; its ``LOOP_RATE_HZ`` is set to the rate flown (``options.rate_hz``), the rate the
+    controller is told.  ``observers``: objects with ``write_step(t, sample, out, controller,
+    commands, latency_us)``, called after every step (``log`` is one, with the events too)."""
+
+    def __init__(self, transport, params, mission, options: LoopOptions, gcs=None, log=None,
+                 observers=(), controller_factory: Optional[Callable] = None):
+        self.transport, self.mission, self.options = transport, mission, options
+        self.params = dict(params)
+        self.params["LOOP_RATE_HZ"] = float(options.rate_hz)
+        self.gcs, self.log = gcs, log
+        self.observers = ([log] if log is not None else []) + list(observers)
+        self.controller_factory = controller_factory or default_controller
+        self._clock = transport.clock
+        self._nominal_dt = 1.0 / float(options.rate_hz)
+        self._delay_s = options.artificial_delay_s
+        # the loop's own timing (latency, compute, deadlines): over a link, not in process
+        self._timed = not getattr(transport, "synchronous", False)
         self.stats = LoopStats()
         self.modes = ModeMachine(self._on_mode)
-        self.io = VehicleIO(link, self.params, options.lockstep, self.stats)
-        self.controller: QuadController | None = None
+        self.guard = SampleGuard(self.params)
+        self.controller = None
         self.trajectory = None            # what the current mode flies (loop time)
         self.t0_usec: int | None = None
         self.last_time_usec: int | None = None
         self.sum_sq_position = self.sum_sq_xi = 0.0
         self.saturated_steps = 0
         self.numeric_resets = self.commands_clamped = self.failsafe_commands = 0
-        self._next_sample_due: float | None = None  # monotonic s (LOOP_SPIN_US)
+        self._next_sample_due: float | None = None  # transport clock s (LOOP_SPIN_US)
         self.source = None
         self.done = False
         self.end: str | None = None
@@ -86,8 +108,8 @@ class FlightLoop:
         self.last_output = self.last_sample = None
         self.events: list[dict] = []
         self.failsafe_reaction_s: float | None = None
-        self._start_wall = time.monotonic()
-        self._last_state_wall: float | None = None
+        self._start_clock = self._clock()
+        self._last_state_clock: float | None = None
         self._state_lost = False
         self._lost_since = 0.0
         self._failsafe_since = self._next_failsafe_s = None
@@ -98,9 +120,11 @@ class FlightLoop:
         self._hold_start = 0.0
         self._last_alarm_s = -math.inf
         self._next_alive_s = 0.0
+        self._next_progress_t = options.progress_period_s
         self._stop_requests, self._stop_handled, self.stop_signal = 0, 0, None
         self._stop_deadline: float | None = None
-        prepare()
+        if options.prepare:  # in real time the first control step must not import scipy
+            prepare()
 
     @property
     def armed(self) -> bool:
@@ -112,11 +136,11 @@ class FlightLoop:
 
     def _facts(self, sample=None, now: float | None = None, arming: bool = False) -> Facts:
         sample = sample or self.last_sample
-        now = time.monotonic() if now is None else now
+        now = self._clock() if now is None else now
         facts = Facts(fresh_limit_s=float(self.params["FS_STATE_T"]))
         if sample is not None:
             facts.has_state = True
-            facts.state_age_s = now - self._last_state_wall if self._last_state_wall is not None else 0.0
+            facts.state_age_s = now - self._last_state_clock if self._last_state_clock is not None else 0.0
             facts.on_ground = sample.measurement.position[2] <= AIRBORNE_HEIGHT_M
             if arming:
                 facts.not_level_or_still = level_and_still(sample.measurement, self.params)
@@ -127,7 +151,7 @@ class FlightLoop:
     def _event(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, to_gcs: bool = True) -> None:
         """Every transition and failsafe: the events log, STATUSTEXT to the GCS, stderr."""
         t = self._t()
-        self.events.append({"wall_s": round(time.monotonic() - self._start_wall, 6), "t": round(t, 6), "text": text})
+        self.events.append({"clock_s": round(self._clock() - self._start_clock, 6), "t": round(t, 6), "text": text})
         if self.log is not None:
             self.log.event(t, text)
         if self.gcs is not None and to_gcs:
@@ -136,7 +160,7 @@ class FlightLoop:
             print(f"flightctl: {text}", file=sys.stderr, flush=True)
 
     def _alarm(self, text: str) -> None:
-        now = time.monotonic()
+        now = self._clock()
         if now - self._last_alarm_s >= ALARM_PERIOD_S:
             self._last_alarm_s = now
             self._event(text, mavlink.MAV_SEVERITY_CRITICAL)
@@ -167,87 +191,111 @@ class FlightLoop:
             if old is Mode.FAILSAFE and self.controller is not None:
                 self.controller.reset()  # its observer is stale after the gap
         elif new is Mode.FAILSAFE:
-            self._failsafe_since = self._next_failsafe_s = time.monotonic()
+            self._failsafe_since = self._next_failsafe_s = self._clock()
         elif new is Mode.DISARMED:
             if self.controller is not None:
                 self.controller.reset()
             if not self._in_step and self.last_time_usec is not None:
                 try:  # motors to zero now, not at the next sample
-                    self.io.send_command(self.last_time_usec, ZERO4, self.armed)
+                    self.transport.send_command(self.last_time_usec, ZERO4, self.armed)
                 except LinkClosedError:
                     pass
 
     # --- one control step -------------------------------------------------------------------
+    def _newest_accepted(self, samples):
+        """The newest sample the guard accepts (each is checked in order, as each is the
+        'previous accepted' of the next); older accepted ones are skipped, and counted."""
+        if len(samples) == 1:  # the common case
+            return None if self.guard.check(samples[0][0]) else samples[0]
+        newest = None
+        for sample, t_ns in samples:
+            if self.guard.check(sample):
+                continue  # rejected before the controller, counted by reason
+            if newest is not None:
+                self.stats.skipped_samples += 1
+            newest = (sample, t_ns)
+        return newest
+
     def _act(self, sample, received_ns: int) -> None:
-        self._last_state_wall = time.monotonic()
+        clock_now = self._clock()
+        self._last_state_clock = clock_now
         self.last_sample = sample
+        time_usec = sample.time_usec
         if self.t0_usec is None:
-            self.t0_usec = sample.time_usec
+            self.t0_usec = time_usec
             self._start(sample)
-        nominal_dt = 1.0 / self.options.rate_hz
-        if self.last_time_usec is None:
+        nominal_dt = self._nominal_dt
+        last = self.last_time_usec
+        if last is None:
             dt = nominal_dt
         else:  # the samples' own clock; clamped against a glitch (PX4 clamps dt the same way)
-            dt = min(max((sample.time_usec - self.last_time_usec) * 1e-6, 0.2 * nominal_dt), 5.0 * nominal_dt)
-        self.last_time_usec = sample.time_usec
-        t = (sample.time_usec - self.t0_usec) * 1e-6
+            dt = (time_usec - last) * 1e-6
+            dt = 0.2 * nominal_dt if dt < 0.2 * nominal_dt else (5.0 * nominal_dt if dt > 5.0 * nominal_dt else dt)
+        self.last_time_usec = time_usec
+        t = (time_usec - self.t0_usec) * 1e-6
         if self._state_lost:  # decided on this sample's state and time
             self._state_lost = False
-            self._event(f"state back after {self._last_state_wall - self._lost_since:.3f} s")
+            self._event(f"state back after {clock_now - self._lost_since:.3f} s")
             self.modes.on_state_back(self._facts(sample))
-        on_ground = sample.measurement.position[2] <= AIRBORNE_HEIGHT_M
-        compute_start = time.perf_counter_ns()
-        out, commands = self._control(sample, t, dt, freeze=on_ground or not self.modes.flying)
-        if self.options.artificial_delay_s:
-            end = time.perf_counter() + self.options.artificial_delay_s
+        measurement = sample.measurement
+        modes = self.modes
+        trajectory = self.trajectory
+        reference = trajectory.sample(t)  # the setpoint, once per step, handed in
+        timed = self._timed
+        if timed:
+            compute_start = time.perf_counter_ns()
+        out, commands, flags = guarded_step(self.controller, measurement, reference, dt,
+                                            measurement.position[2] <= AIRBORNE_HEIGHT_M or not modes.flying,
+                                            self.params)
+        if self._delay_s:
+            end = time.perf_counter() + self._delay_s
             while time.perf_counter() < end:
                 pass
-        compute_ns = time.perf_counter_ns() - compute_start
+        if flags is not None:  # a guard acted
+            if flags.numeric_reset:
+                self.numeric_resets += 1
+                self._alarm("controller output not finite after a reset: hover thrust" if flags.hover_fallback
+                            else "controller state not finite: adaptive parts reset, PID fallback")
+            self.commands_clamped += flags.clamped
         self._in_step = True
-        self.modes.on_step(takeoff_done=t + dt >= self._takeoff_end,
-                           trajectory_done=t + dt > self.trajectory.duration - 1e-9)
+        modes.on_step(t + dt >= self._takeoff_end, t + dt > trajectory.duration - 1e-9)
         self._in_step = False
-        if not self.modes.flying:
+        if not modes.flying:
             commands = ZERO4
-        self.io.send_step(sample.time_usec, out.reference, commands, self.armed)
-        sent_ns = time.monotonic_ns()
-        # when the next sample is due (LOOP_SPIN_US): lockstep answers at once, real time a period on
-        self._next_sample_due = (sent_ns * 1e-9 if self.options.lockstep
-                                 else received_ns * 1e-9 + 1.0 / self.options.rate_hz)
-        self.stats.record(received_ns, compute_ns, sent_ns, None if self.options.lockstep else dt)
-        p, r = sample.measurement.position, out.reference.position
-        self.sum_sq_position += (p[0] - r[0]) ** 2 + (p[1] - r[1]) ** 2 + (p[2] - r[2]) ** 2
-        self.sum_sq_xi += sum((a - b) ** 2 for a, b in zip(out.xi, out.attitude_reference.xi))
-        self.saturated_steps += out.saturated
+        transport = self.transport
+        if timed:
+            compute_ns = time.perf_counter_ns() - compute_start
+        transport.send_step(time_usec, reference, commands, modes.armed)
+        if timed:
+            sent_ns = transport.now_ns()
+            realtime = transport.realtime
+            # when the next sample is due (LOOP_SPIN_US): lockstep answers at once, real time a period on
+            self._next_sample_due = received_ns * 1e-9 + nominal_dt if realtime else sent_ns * 1e-9
+            self.stats.record(received_ns, compute_ns, sent_ns, dt if realtime else None)
+        else:
+            sent_ns = received_ns
+            self.stats.steps += 1
+        p, r = measurement.position, reference.position
+        ex, ey, ez = p[0] - r[0], p[1] - r[1], p[2] - r[2]
+        self.sum_sq_position += ex * ex + ey * ey + ez * ez
+        xi, xi_des = out.xi, out.attitude_reference.xi
+        e0, e1, e2, e3 = xi[0] - xi_des[0], xi[1] - xi_des[1], xi[2] - xi_des[2], xi[3] - xi_des[3]
+        self.sum_sq_xi += e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
+        if out.saturated:
+            self.saturated_steps += 1
         self.last_output = out
-        if self.log is not None:
-            self.log.write_step(t, sample, out, self.controller, commands, (sent_ns - received_ns) * 1e-3)
-        if self._flown and self.modes.mode is Mode.DISARMED and t + dt > self.trajectory.duration - 1e-9:
+        if self.observers:
+            latency_us = (sent_ns - received_ns) * 1e-3
+            for observer in self.observers:
+                observer.write_step(t, sample, out, self.controller, commands, latency_us)
+        if self._flown and modes.mode is Mode.DISARMED and t + dt > self.trajectory.duration - 1e-9:
             self._finish(self._end_of_flight())
-        elif self._stop_deadline is not None and not self.modes.armed:
+        elif self._stop_deadline is not None and not modes.armed:
             self._finish("signal")  # the sample after motors to zero answered: leave now
-        if not self.options.quiet and self.stats.steps % int(5 * self.options.rate_hz) == 0:
-            print(f"flightctl: t = {t:5.1f} s  position error {math.dist(p, r):.3f} m", file=sys.stderr, flush=True)
-
-    def _control(self, sample, t: float, dt: float, freeze: bool):
-        """The controller's step with the numerical guard: a non-finite controller state resets
-        the adaptive parts and repeats the step (the PID baseline), with an alarm."""
-        controller = self.controller
-        controller.trajectory = self.trajectory
-        out = controller.step(sample.measurement, t, dt, freeze=freeze)
-        if not controller_state_finite(controller, out):
-            self.numeric_resets += 1
-            controller.reset()
-            out = controller.step(sample.measurement, t, dt, freeze=freeze)
-            if controller_state_finite(controller, out):
-                self._alarm("controller state not finite: adaptive parts reset, PID fallback")
-            else:
-                controller.reset()
-                out.rotor_commands = hover_commands(self.params)
-                self._alarm("controller output not finite after a reset: hover thrust")
-        commands, clamped = safe_commands(out.rotor_commands)
-        self.commands_clamped += clamped
-        return out, commands
+        if t >= self._next_progress_t:
+            self._next_progress_t += self.options.progress_period_s
+            if not self.options.quiet:
+                print(f"flightctl: t = {t:5.1f} s  position error {math.dist(p, r):.3f} m", file=sys.stderr, flush=True)
 
     def _start(self, sample) -> None:
         """First sample: an airborne start is armed in flight by design; a ground start arms (with
@@ -256,7 +304,7 @@ class FlightLoop:
         position = sample.measurement.position
         self.mission = resolve_at_start(self.mission, position)
         self.trajectory = self.mission
-        self.controller = QuadController(self.params, self.mission)
+        self.controller = self.controller_factory(self.params)
         airborne = position[2] > AIRBORNE_HEIGHT_M
         facts = self._facts(sample, arming=True)
         if airborne and facts.param_problems:
@@ -293,8 +341,10 @@ class FlightLoop:
 
     def apply_param_changes(self, values: dict) -> None:
         """The one point where a parameter changed in flight reaches the controller (and the guards)."""
-        self.params = dict(values)
-        self.io.guard.params = self.params
+        values = dict(values)
+        values["LOOP_RATE_HZ"] = float(self.options.rate_hz)
+        self.params = values
+        self.guard.params = self.params
         if self.controller is not None:
             self.controller.apply_params(self.params)
 
@@ -310,26 +360,30 @@ class FlightLoop:
         if self._stop_deadline is not None and (now > self._stop_deadline or self.t0_usec is None):
             self._finish("signal")
         if self.t0_usec is None:
-            if now - self._start_wall > VEHICLE_WAIT_S:
-                self._finish("vehicle_lost", f"no vehicle state on {self.link!r} after {VEHICLE_WAIT_S:.0f} s")
+            gone = self.transport.vehicle_gone()
+            if gone:
+                self._finish("vehicle_lost", gone)
+            elif now - self._start_clock > VEHICLE_WAIT_S:
+                self._finish("vehicle_lost", f"no vehicle state on {self.transport.describe()} after "
+                                             f"{VEHICLE_WAIT_S:.0f} s")
             return
-        age = now - self._last_state_wall
+        age = now - self._last_state_clock
         if age > p["FS_STATE_T"] and not self._state_lost:
-            self._state_lost, self._lost_since = True, self._last_state_wall
+            self._state_lost, self._lost_since = True, self._last_state_clock
             self._event(f"no state sample for {age:.3f} s (FS_STATE_T {p['FS_STATE_T']:g} s)", mavlink.MAV_SEVERITY_CRITICAL)
-            self.io.guard.reset()
+            self.guard.reset()
             self.modes.on_state_lost(self._facts(now=now), int(p["FS_STATE_ACT"]))
         if self.modes.in_failsafe:
             self._failsafe_tick(now)
         if age > p["FS_LOST_T"]:
             self._finish("vehicle_lost", f"no state sample for {age:.1f} s (FS_LOST_T): vehicle lost")
-        elif self.vehicle_alive is not None and now >= self._next_alive_s:
+        elif now >= self._next_alive_s:
             self._next_alive_s = now + ALIVE_CHECK_S
-            gone = self.vehicle_alive()
+            gone = self.transport.vehicle_gone()
             if gone:
                 self._finish("vehicle_lost", gone)
         if self.gcs is not None:
-            hb_age = self.gcs.heartbeat_age(now)
+            hb_age = self.gcs.heartbeat_age(time.monotonic())
             if hb_age is not None and hb_age > p["FS_GCS_T"]:
                 self._event(f"ground station lost: no heartbeat for {hb_age:.1f} s", mavlink.MAV_SEVERITY_WARNING,
                             to_gcs=False)  # it would not hear it
@@ -343,11 +397,11 @@ class FlightLoop:
         p = self.params
         self._next_failsafe_s = max(self._next_failsafe_s + 1.0 / self.options.rate_hz, now)
         if self.failsafe_reaction_s is None:
-            self.failsafe_reaction_s = now - self._last_state_wall
+            self.failsafe_reaction_s = now - self._last_state_clock
         fraction = 1.0 if now - self._failsafe_since < p["FS_HOLD_T"] else float(p["FS_DESC_THR"])
         # stamped with the last sample's time: a real-time simulator applies the newest command and
         # takes the next sample's answer after it; a lockstep one, waiting for that answer, ignores it
-        self.io.send_command(self.last_time_usec, hover_commands(p, fraction), self.armed)
+        self.transport.send_command(self.last_time_usec, hover_commands(p, fraction), self.armed)
         self.failsafe_commands += 1
 
     def _finish(self, end: str, message: str = "") -> None:
@@ -361,28 +415,51 @@ class FlightLoop:
 
     # --- the loop ---------------------------------------------------------------------------
     def run(self) -> dict:
-        last_heartbeat = -1.0
+        """Fly until the flight ends; the summary.  A transport that is ``synchronous`` (the
+        in-process simulation: a sample is always there, nothing to wait for, no heartbeat, no
+        ground station) is driven by the lean loop of :meth:`_run_synchronous`; both take each
+        sample through the same step (guard, :meth:`_act`, watchdogs)."""
+        if getattr(self.transport, "synchronous", False) and self.gcs is None:
+            return self._run_synchronous()
+        transport = self.transport
+        clock = self._clock
+        last_heartbeat = -math.inf
         base_timeout = min(0.05, 2.0 / self.options.rate_hz)
         try:
             while not self.done:
-                now = time.monotonic()
+                now = clock()
                 period = HEARTBEAT_PERIOD_S if self.t0_usec is not None else 0.2  # knock often until answered
                 if now - last_heartbeat >= period:
-                    self.io.heartbeat(self.armed, self.modes.mode.code)
+                    transport.heartbeat(self.armed, self.modes.mode.code)
                     last_heartbeat = now
                 timeout = base_timeout
-                if self._last_state_wall is not None and not self._state_lost:  # wake for the state watchdog
-                    timeout = min(timeout, max(self._last_state_wall + self.params["FS_STATE_T"] - now, 0.0))
+                if self._last_state_clock is not None and not self._state_lost:  # wake for the state watchdog
+                    timeout = min(timeout, max(self._last_state_clock + self.params["FS_STATE_T"] - now, 0.0))
                 if self.modes.in_failsafe:
                     timeout = min(timeout, max(self._next_failsafe_s - now, 0.0))
                 timeout, spin = self._wait_plan(now, timeout)
-                received = self.link.poll(timeout, spin)
-                newest = self.io.newest_sample(received, self.last_time_usec) if received else None
-                if newest is not None:
-                    self._act(*newest)
-                self._watchdogs(time.monotonic())
+                samples = transport.receive(timeout, spin, self.last_time_usec)
+                if samples:
+                    newest = self._newest_accepted(samples)
+                    if newest is not None:
+                        self._act(*newest)
+                self._watchdogs(clock())
                 if self.gcs is not None:
                     self._service_gcs()
+        except LinkClosedError as exc:
+            self._finish("link_closed", f"vehicle link closed: {exc}")
+        return self.summary()
+
+    def _run_synchronous(self) -> dict:
+        receive, clock, watchdogs = self.transport.receive, self._clock, self._watchdogs
+        try:
+            while not self.done:
+                samples = receive(0.0, 0.0, self.last_time_usec)
+                if samples:
+                    newest = self._newest_accepted(samples)
+                    if newest is not None:
+                        self._act(*newest)
+                watchdogs(clock())
         except LinkClosedError as exc:
             self._finish("link_closed", f"vehicle link closed: {exc}")
         return self.summary()
@@ -410,28 +487,34 @@ class FlightLoop:
 
     def summary(self) -> dict:
         steps = max(self.stats.steps, 1)
+        counters = self.transport.counters()
+        rejected = dict(self.guard.rejected)
+        for reason, n in counters.get("unusable", {}).items():
+            rejected[reason] = rejected.get(reason, 0) + n
         return {
             "end": self.end or "completed",
             "end_message": self.end_message,
             "mode": str(self.modes.mode),
+            "mode_history": [[str(old), str(new), reason] for old, new, reason in self.modes.history],
             "rmse_position": math.sqrt(self.sum_sq_position / steps),
             "rmse_xi": math.sqrt(self.sum_sq_xi / steps),
             "duration_s": 0.0 if self.last_time_usec is None else (self.last_time_usec - self.t0_usec) * 1e-6,
             "steps": self.stats.steps,
             "state_source": self.source,
             "saturation_fraction": self.saturated_steps / steps,
-            "loop": {"rate_hz": self.stats.rate_hz(), "lockstep": self.options.lockstep,
+            "loop": {"rate_hz": self.stats.rate_hz(), "control_rate_hz": self.options.rate_hz,
+                     "lockstep": self.transport.lockstep,
                      "latency_us": self.stats.latency_us.summary(),
                      "compute_us": self.stats.compute_us.summary(),
-                     "missed_deadlines": None if self.options.lockstep else self.stats.missed_deadlines,
+                     "missed_deadlines": self.stats.missed_deadlines if self.transport.realtime else None,
                      "skipped_samples": self.stats.skipped_samples},
-            "stale_samples": self.io.stale_samples,
-            "resent_answers": self.io.resent_answers,
-            "rejected_samples": dict(self.io.guard.rejected),
+            "stale_samples": counters.get("stale_samples", 0),
+            "resent_answers": counters.get("resent_answers", 0),
+            "rejected_samples": rejected,
             "numeric_resets": self.numeric_resets,
             "commands_clamped": self.commands_clamped,
             "failsafe": {"commands": self.failsafe_commands, "reaction_s": self.failsafe_reaction_s},
-            "dropped_packets": dict(self.link.dropped),
+            "dropped_packets": counters.get("dropped_packets", {}),
             "gcs": None if self.gcs is None else self.gcs.counters(),
             "events": list(self.events),
         }

@@ -18,14 +18,15 @@ class RollingPercentiles:
         self._counts = [0] * (self.DECADES * self.BINS_PER_DECADE + 2)
         self._scale = self.BINS_PER_DECADE / math.log(10.0)
         self._log_low = math.log(self.LOW)
+        self._last_bin = len(self._counts) - 1
         self.count = 0
         self.maximum = 0.0
 
     def add(self, value: float) -> None:
         if value > self.LOW:
             i = 1 + int((math.log(value) - self._log_low) * self._scale)
-            if i >= len(self._counts):
-                i = len(self._counts) - 1
+            if i > self._last_bin:
+                i = self._last_bin
         else:
             i = 0
         self._counts[i] += 1
@@ -73,7 +74,7 @@ class LoopStats:
         self.compute_us.add(compute_ns * 1e-3)
         if period_s is not None and latency > period_s * 1e6:
             self.missed_deadlines += 1
-        if self.first_sample_ns is None:
+        if self.steps == 0:
             self.first_sample_ns = received_ns
         self.last_sample_ns = received_ns
         self.steps += 1

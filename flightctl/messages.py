@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from flightctl import frames
-from flightctl.control.quad import Measurement
+from flightctl.control.types import Measurement
 
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_FRD = 12
@@ -30,7 +30,7 @@ class StateSample:
 
 
 def _finite(values) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return math.isfinite(sum(values))  # a NaN or an inf anywhere makes the sum non-finite
 
 
 def sample_from_odometry(msg) -> StateSample | None:
@@ -41,8 +41,8 @@ def sample_from_odometry(msg) -> StateSample | None:
     position_ned = (msg.x, msg.y, msg.z)
     twist = (msg.vx, msg.vy, msg.vz)
     rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-    if not _finite(q_ned + position_ned + twist + rates_frd):
-        return None
+    if not math.isfinite(sum(q_ned) + sum(position_ned) + sum(twist) + sum(rates_frd)):
+        return None  # a NaN or an inf anywhere makes a sum non-finite
     velocity_ned = frames.body_frd_to_ned(q_ned, twist) if msg.child_frame_id == MAV_FRAME_BODY_FRD else twist
     return StateSample(msg.time_usec, Measurement(
         frames.vec_ned_to_nwu(position_ned), frames.vec_ned_to_nwu(velocity_ned),

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 
-from flightctl.trajectory import Hover, Reference, Step, Waypoints
+from flightctl.control.types import Reference
+from flightctl.trajectory import Hover, Step, Waypoints
 
 TAKEOFF_TIME_S = 8.0        # ground start: climb to the mission's first point in this time
 LAND_RATE_MPS = 0.5         # a commanded or failsafe landing descends at this rate

@@ -35,6 +35,7 @@ from enum import Enum
 from typing import Callable
 
 from flightctl.constants import GRAVITY_MPS2
+from flightctl.control.quad import translational_divider
 
 AIRBORNE_HEIGHT_M = 0.05      # at or below this height (m, up) the vehicle is on the ground
 EULER_LIMIT = 1.2             # explicit Euler of the controller states needs k1 dt <= about 1.2
@@ -102,7 +103,8 @@ def level_and_still(measurement, params) -> str:
 def parameter_problems(params, rate_hz: float) -> list[str]:
     """Preflight validation of the parameter set as a whole (each value is already checked
     against its declaration by the registry): every value declared and in range, the rotors
-    able to hover with a margin, explicit Euler stable at the control rate, FS_ times consistent."""
+    able to hover with a margin, explicit Euler stable at the control rate, FS_ times consistent,
+    the translational loop on a whole divider of the control rate."""
     from flightctl.param_decls import default_params
     from flightctl.params import ParamError
     problems = []
@@ -123,6 +125,10 @@ def parameter_problems(params, rate_hz: float) -> list[str]:
             problems.append(f"{name} {params[name]:g} at {rate_hz:g} Hz: k1 dt {params[name] * dt:.2f} > {EULER_LIMIT:g}")
     if params["FS_LOST_T"] < params["FS_STATE_T"]:
         problems.append("FS_LOST_T is shorter than FS_STATE_T")
+    try:
+        translational_divider(rate_hz, params["TRN_RATE_HZ"])
+    except ValueError as exc:
+        problems.append(str(exc))
     return problems
 
 
@@ -147,16 +153,16 @@ class ModeMachine:
         self.history: list[tuple[Mode, Mode, str]] = []
 
     @property
-    def armed(self) -> bool:
-        return self.mode in ARMED
+    def mode(self) -> Mode:
+        return self._mode
 
-    @property
-    def flying(self) -> bool:
-        return self.mode in FLYING
-
-    @property
-    def in_failsafe(self) -> bool:
-        return self.mode is Mode.FAILSAFE
+    @mode.setter
+    def mode(self, mode: Mode) -> None:
+        """Also sets ``armed``, ``flying`` and ``in_failsafe``, which the loop reads every step."""
+        self._mode = mode
+        self.armed = mode in ARMED
+        self.flying = mode in FLYING
+        self.in_failsafe = mode is Mode.FAILSAFE
 
     def _go(self, new: Mode, reason: str) -> None:
         """The only place the mode changes."""
@@ -220,6 +226,8 @@ class ModeMachine:
 
     def on_step(self, takeoff_done: bool, trajectory_done: bool) -> None:
         """After a control step: the climb reached the mission; the mission or landing ended."""
+        if not (takeoff_done or trajectory_done):
+            return  # the common case
         if self.mode is Mode.TAKEOFF and takeoff_done:
             self._go(Mode.MISSION, "takeoff complete")
         elif self.mode in (Mode.TAKEOFF, Mode.MISSION, Mode.LAND) and trajectory_done:

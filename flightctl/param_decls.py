@@ -5,7 +5,7 @@ defaults are our best tuning; ``params/paper.params`` holds the paper's Table 1-
 """
 from __future__ import annotations
 
-from flightctl.params import ParamSet
+from flightctl.params import Param, ParamSet
 from flightctl.params import int_param as _int
 from flightctl.params import real_param as _real
 
@@ -80,10 +80,12 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _int("TRN_CL_EN", 1, 0, 1, "-", "Composite learning: the k3 s_D terms of eq 26, 28 on (1)"),
     _int("TRN_SAT_FRZ", 1, 0, 1, "-",
          "Freeze W, eta and the integral while the tilt clamp acts or a rotor saturates (1)"),
-    _real("TRN_RATE_HZ", 500.0, 50.0, 4000.0, "Hz",
-          "Rate of the translational NN + DO (LOOP_RATE_HZ / TRN_RATE_HZ, rounded, is its divider)",
-          "The outer loop (k1 = 5.5 rad/s) runs on an integer divider of the control rate, as position"
-          " loops do; the command filter and the attitude loop run at the full control rate."),
+    _real("TRN_RATE_HZ", 250.0, 50.0, 4000.0, "Hz",
+          "Rate of the translational NN + DO: a whole divider of the control rate LOOP_RATE_HZ",
+          "The outer loop (k1 = 5.5 rad/s) runs every LOOP_RATE_HZ / TRN_RATE_HZ control steps, as"
+          " position loops do; the command filter and the attitude loop run at the full control rate."
+          " A value that does not divide the rate flown is refused at start (250 divides the 250 Hz of"
+          " lockstep and the 1 kHz in process)."),
     _real("TRN_FLT_BW", 15.0, 1.0, 200.0, "rad/s",
           "Bandwidth of the critically damped command filter before the attitude loop"),
     _int("TRN_HIDDEN", 20, 1, 200, "-", "Hidden sigmoid units of the translational ELM", reboot=True),
@@ -102,6 +104,9 @@ DECLARATIONS: tuple[Param, ...] = tuple([
          reboot=True),
     # --- LOOP: rates ------------------------------------------------------------------------
     _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",
+          "The rate the controller is stepped at.  flightctl sets it to the rate it flies (--rate, or"
+          " 250 Hz in lockstep), so the controller and a ground station read the truth; in real time"
+          " without --rate it is the rate asked of the simulator.",
           reboot=True),
     _real("LOOP_SPIN_US", 300.0, 0.0, 5000.0, "us",
           "Busy-wait window for the next state sample; 0 always sleeps in select()",

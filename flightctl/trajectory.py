@@ -14,37 +14,15 @@ from __future__ import annotations
 import bisect
 import json
 import math
-from dataclasses import dataclass
 from os import PathLike
 from typing import Sequence
 
 import numpy as np
 
-Vec3 = tuple[float, float, float]
-ZERO3: Vec3 = (0.0, 0.0, 0.0)
+from flightctl.control.types import Reference, Vec3
+from flightctl.control.types import at_rest as _at_rest
+
 EARTH_RADIUS_M = 6371000.0  # mean radius, the value of PX4's local projection
-
-
-@dataclass(slots=True)
-class Reference:
-    """One reference sample, NWU: position m, velocity m/s, acceleration m/s^2, jerk m/s^3,
-    snap m/s^4; yaw rad, yaw_rate rad/s, yaw_acceleration rad/s^2.
-
-    A value: consumers never change one (a frozen dataclass would say so, at 2 us per build,
-    once per control step)."""
-
-    position: Vec3
-    velocity: Vec3
-    acceleration: Vec3
-    jerk: Vec3
-    snap: Vec3
-    yaw: float = 0.0
-    yaw_rate: float = 0.0
-    yaw_acceleration: float = 0.0
-
-
-def _at_rest(position: Vec3, yaw: float = 0.0) -> Reference:
-    return Reference(position, ZERO3, ZERO3, ZERO3, ZERO3, yaw, 0.0, 0.0)
 
 
 def _finite(name: str, value: float) -> float:

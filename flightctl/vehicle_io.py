@@ -1,67 +1,83 @@
-"""The flight loop's side of the simulator link: state samples in, commands out.
+"""The MAVLink vehicle transport: the flight loop's side of PX4's simulator link.
 
-:class:`VehicleIO` dispatches each received batch by type (one reader, DESIGN.md 4), turns
-ODOMETRY (or HIL_STATE_QUATERNION + HIL_SENSOR) into state samples, drops samples that are not
-newer than the last one acted on (``stale_samples``) and passes the rest through the input
-guards (flightctl.guards, counted by reason), then keeps the newest.  It sends one
-POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS datagram per step and remembers it: a lockstep
-sample that comes again well after the answer (the answer was lost, the simulator re-sent the
-sample) is answered again with the same datagram (``resent_answers``), never re-computed.
+:class:`MavlinkVehicle` is the transport :class:`flightctl.loop.FlightLoop` flies over a
+:class:`flightctl.link.MavLink` (flightctl.transport states the contract; the in-process harness
+has the other one).  It dispatches each received batch by type (one reader, docs/mavlink.md),
+turns ODOMETRY (or HIL_STATE_QUATERNION + HIL_SENSOR) into state samples and drops samples that
+are not newer than the last one acted on (``stale_samples``); the flight loop guards the rest.  It
+sends one POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS datagram per step and remembers it: a
+lockstep sample that comes again well after the answer (the answer was lost, the simulator re-sent
+the sample) is answered again with the same datagram (``resent_answers``), never re-computed.
+Its clock is the wall clock (time.monotonic): in lockstep no state means no simulated time either,
+so the samples' clock cannot time its own loss.
 """
 from __future__ import annotations
 
 import time
+from typing import Callable, Optional
 
 from flightctl import messages
-from flightctl.guards import SampleGuard
 
 RESEND_MIN_S = 0.025        # a repeated sample this long after our answer: the answer was lost
 
 
-class VehicleIO:
-    def __init__(self, link, params, lockstep: bool, stats):
-        self.link, self.lockstep, self.stats = link, lockstep, stats
-        self.guard = SampleGuard(params)
+class MavlinkVehicle:
+    """A vehicle (simulator) on ``link``; ``vehicle_alive()`` (optional) returns why the vehicle
+    is gone (a bundled simulator exited) or None."""
+
+    def __init__(self, link, lockstep: bool, vehicle_alive: Optional[Callable[[], Optional[str]]] = None):
+        self.link, self.lockstep = link, lockstep
+        self.realtime = not lockstep
+        self._vehicle_alive = vehicle_alive
         self.odometry_seen = False
         self.stale_samples = self.resent_answers = 0
+        self.unusable = {"unsupported_frame": 0, "non_finite": 0}  # samples that could not be read
         self._last_hil_state = None
         self._last_answer = None  # (time_usec, sent monotonic s, messages)
 
+    # --- clocks ---------------------------------------------------------------------------------
+    clock = staticmethod(time.monotonic)       # the watchdogs' clock, s
+    now_ns = staticmethod(time.monotonic_ns)   # receipt and send stamps
+
+    def describe(self) -> str:
+        return self.link.describe()
+
+    def vehicle_gone(self) -> Optional[str]:
+        return self._vehicle_alive() if self._vehicle_alive is not None else None
+
     # --- in -------------------------------------------------------------------------------------
-    def newest_sample(self, received, last_time_usec):
-        """Dispatch a batch; return the newest usable (sample, receipt_ns) or None."""
-        newest = None
+    def receive(self, timeout: float, spin: float, last_time_usec):
+        """Poll the link; the state samples newer than ``last_time_usec``, in arrival order, each
+        with its receipt stamp (monotonic ns).  Samples that cannot be read are counted by reason in
+        ``unusable`` (the loop's guard counts what it rejects)."""
+        received = self.link.poll(timeout, spin)
+        if not received:
+            return ()
+        samples = []
         for msg, t_ns in received:
             kind = msg.get_type()
             if kind == "ODOMETRY":
                 self.odometry_seen = True
                 sample = messages.sample_from_odometry(msg)
-                if sample is None:
-                    self.guard.reject("unsupported_frame" if msg.frame_id != messages.MAV_FRAME_LOCAL_NED
-                                      else "non_finite")
-                    continue
             elif kind == "HIL_STATE_QUATERNION":
                 self._last_hil_state = msg
                 continue
             elif kind == "HIL_SENSOR" and not self.odometry_seen and self._last_hil_state is not None:
                 sample = messages.sample_from_hil(self._last_hil_state, msg)
-                if sample is None:
-                    self.guard.reject("non_finite")
-                    continue
             else:
+                continue
+            if sample is None:
+                self.unusable["unsupported_frame" if kind == "ODOMETRY" and msg.frame_id != messages.MAV_FRAME_LOCAL_NED
+                              else "non_finite"] += 1
                 continue
             if last_time_usec is not None and sample.time_usec <= last_time_usec:
                 self._not_newer(sample, t_ns)
                 continue
-            if newest is not None and sample.time_usec <= newest[0].time_usec:
+            if samples and sample.time_usec <= samples[-1][0].time_usec:
                 self.stale_samples += 1
                 continue
-            if self.guard.check(sample):
-                continue  # rejected before the estimator, counted by reason
-            if newest is not None:
-                self.stats.skipped_samples += 1
-            newest = (sample, t_ns)
-        return newest
+            samples.append((sample, t_ns))
+        return samples
 
     def _not_newer(self, sample, t_ns: int) -> None:
         """A sample not newer than the last acted on: stale, or a lockstep re-send of it."""
@@ -97,3 +113,7 @@ class VehicleIO:
         base_mode = messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (messages.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         self.link.send(self.link.mav.heartbeat_encode(2, 0, base_mode, custom_mode,
                                                       4 if armed else 3))  # QUADROTOR, GENERIC, ACTIVE/STANDBY
+
+    def counters(self) -> dict:
+        return {"stale_samples": self.stale_samples, "resent_answers": self.resent_answers,
+                "unusable": dict(self.unusable), "dropped_packets": dict(self.link.dropped)}

@@ -19,14 +19,14 @@ import signal
 import sys
 import time
 
-from flightctl.link import LinkError, MavLink, load_signing_key
+from flightctl.link import LinkError, MavLink
+from flightctl.signing import load_signing_key
 from flightctl.params import ParamError, ParamSet
 from flightctl.trajectory import PaperTrajectory
 
-from .endpoint import STARTS, EndpointConfig, VehicleEndpoint, initial_state
+from .endpoint import EndpointConfig, VehicleEndpoint
 from .param_decls import WIND_CODES, default_sim_params, sensor_preset_params
-from .runner import control_divider
-from .simulation import Simulation
+from .simulation import STARTS, Simulation, control_divider, initial_state
 
 PROG = "sim_bridge"
 DEFAULT_UDP_PORT, DEFAULT_TCP_PORT = 14550, 4560
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     except (ParamError, ValueError, LinkError) as exc:
         say(f"error: {exc}")
         return 2
-    sim = Simulation(params, initial_state(args.start, PaperTrajectory()))
+    sim = Simulation(params, initial_state(args.start, PaperTrajectory().sample(0.0)))
     gcs = None
     try:
         link = open_link(args)

@@ -35,9 +35,8 @@ from flightctl.frames import vec_ned_to_nwu
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import RollingPercentiles
 
-from .physics.plant import trim_state
 from .sim_messages import ARMED, decode_controls, heartbeat_msg, sample_messages  # noqa: F401
-from .simulation import Simulation, trim_on_reference
+from .simulation import Simulation
 
 RESEND_INTERVAL_S = 0.05     # sample 0 is re-sent this often until the first command
 LOCKSTEP_RESEND_S = 0.5      # later samples this often while their command is awaited
@@ -51,18 +50,6 @@ _ID_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _ID_TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 _POSITION_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
-STARTS = ("air", "ground")
-
-
-def initial_state(start: str, trajectory) -> list[float]:
-    """air: in trim on the reference at t = 0 (DESIGN.md 3); ground: resting level at z = 0 below
-    the reference's x, y, with its yaw."""
-    ref = trajectory.sample(0.0)
-    if start == "air":
-        return trim_on_reference(ref)
-    if start == "ground":
-        return trim_state((ref.position[0], ref.position[1], 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, ref.yaw))
-    raise ValueError(f"start must be one of {STARTS}, not {start!r}")
 
 
 # ---- the endpoint ------------------------------------------------------------------------------

@@ -4,7 +4,7 @@ flightctl never sees these names: the controller has its own nominal model (VEH_
 """
 from __future__ import annotations
 
-from flightctl.params import ParamSet
+from flightctl.params import Param, ParamSet
 from flightctl.params import int_param as _int
 from flightctl.params import real_param as _real
 

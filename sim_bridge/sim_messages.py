@@ -6,11 +6,11 @@ from __future__ import annotations
 import math
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.frames import (EARTH_FIELD_NED_GAUSS, course_over_ground_cdeg, ground_speed_cmps,
-                              isa_pressure_altitude_m, isa_pressure_hpa, isa_temperature_degc,
-                              mag_body_frd_gauss, mps_to_cmps, ned_to_body_frd, ned_to_geodetic,
-                              ned_to_global_int, quat_nwu_to_ned, rates_flu_to_frd, vec_flu_to_frd,
-                              vec_mps2_to_mg, vec_mps_to_cmps, vec_nwu_to_ned)
+from flightctl.atmosphere import (EARTH_FIELD_NED_GAUSS, isa_pressure_altitude_m, isa_pressure_hpa,
+                                  isa_temperature_degc, mag_body_frd_gauss)
+from flightctl.frames import (course_over_ground_cdeg, ground_speed_cmps, mps_to_cmps, ned_to_body_frd,
+                              ned_to_geodetic, ned_to_global_int, quat_nwu_to_ned, rates_flu_to_frd,
+                              vec_flu_to_frd, vec_mps2_to_mg, vec_mps_to_cmps, vec_nwu_to_ned)
 from flightctl.link import mavlink
 from flightctl.rotations import mat_t_vec, quat_to_matrix
 
@@ -62,13 +62,19 @@ def hil_state_quaternion_msg(mav, time_us: int, plant, wind_nwu_mps, specific_fo
                                            acc_mg[0], acc_mg[1], acc_mg[2])
 
 
+def odometry_fields(position_ned_m, velocity_ned_mps, q_body_to_ned, rates_frd_radps) -> tuple:
+    """ODOMETRY's float fields in wire order: x, y, z (LOCAL_NED), q (4), vx, vy, vz and the
+    rates in the child frame BODY_FRD."""
+    v_frd = ned_to_body_frd(q_body_to_ned, velocity_ned_mps)
+    return (position_ned_m[0], position_ned_m[1], position_ned_m[2], *q_body_to_ned,
+            v_frd[0], v_frd[1], v_frd[2], rates_frd_radps[0], rates_frd_radps[1], rates_frd_radps[2])
+
+
 def odometry_msg(mav, time_us: int, position_ned_m, velocity_ned_mps, q_body_to_ned, rates_frd_radps):
     """Position and attitude in LOCAL_NED, velocity and rates in the child frame BODY_FRD."""
-    v_frd = ned_to_body_frd(q_body_to_ned, velocity_ned_mps)
+    f = odometry_fields(position_ned_m, velocity_ned_mps, q_body_to_ned, rates_frd_radps)
     return mav.odometry_encode(time_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                               position_ned_m[0], position_ned_m[1], position_ned_m[2], q_body_to_ned,
-                               v_frd[0], v_frd[1], v_frd[2],
-                               rates_frd_radps[0], rates_frd_radps[1], rates_frd_radps[2],
+                               f[0], f[1], f[2], f[3:7], f[7], f[8], f[9], f[10], f[11], f[12],
                                UNKNOWN_COVARIANCE, UNKNOWN_COVARIANCE, 0,
                                mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100)
 
@@ -80,12 +86,16 @@ def hil_gps_msg(mav, time_us: int, position_ned_m, velocity_ned_mps):
                               v[0], v[1], v[2], course_over_ground_cdeg(velocity_ned_mps), 10, 0, 0)
 
 
+def measured_ned(sim):
+    """What the sensors report (sim.measure(), which draws the sensor noise once) as MAVLink
+    sends it: position (m) and velocity (m/s) in NED, q body FRD -> NED; the rates stay FLU."""
+    position, velocity, q, rates = sim.measure()
+    return vec_nwu_to_ned(position), vec_nwu_to_ned(velocity), quat_nwu_to_ned(q), rates
+
+
 def sample_messages(mav, time_us: int, sim, with_gps: bool) -> list:
     """Every message of one state sample, in sending order (draws the sensor noise once)."""
-    position, velocity, q, rates = sim.measure()
-    position_ned = vec_nwu_to_ned(position)
-    velocity_ned = vec_nwu_to_ned(velocity)
-    q_ned = quat_nwu_to_ned(q)
+    position_ned, velocity_ned, q_ned, rates = measured_ned(sim)
     specific_force = sim.plant.specific_force_body(sim.wind_now)
     msgs = [hil_state_quaternion_msg(mav, time_us, sim.plant, sim.wind_now, specific_force),
             odometry_msg(mav, time_us, position_ned, velocity_ned, q_ned, rates_flu_to_frd(rates))]

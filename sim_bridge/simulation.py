@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.control.guidance import attitude_from_acceleration, attitude_reference_derivatives
+from flightctl.flatness import attitude_from_acceleration, attitude_reference_derivatives
 from flightctl.geometry import FRAMES
 
 from .noise import BandLimitedWhiteNoise, SensorNoise
@@ -19,6 +19,17 @@ from .physics.plant import Plant, trim_state
 from .physics.rigid_body import ZERO6
 from .physics.vehicle import VehicleParams
 from .wind import WIND_MODELS, make_wind
+
+
+def control_divider(physics_rate_hz: float, control_rate_hz: float) -> int:
+    """Physics steps per sample/control step; the control rate must divide the physics rate
+    (ValueError naming both otherwise)."""
+    ratio = physics_rate_hz / control_rate_hz
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9:
+        raise ValueError(f"control rate {control_rate_hz:g} Hz does not divide the physics rate "
+                         f"{physics_rate_hz:g} Hz")
+    return n
 
 
 def vehicle_from_params(p) -> VehicleParams:
@@ -33,8 +44,9 @@ def vehicle_from_params(p) -> VehicleParams:
 
 
 def trim_on_reference(reference) -> list[float]:
-    """DESIGN.md 3: start in trim on the reference: its position and velocity, and the attitude
-    (and attitude rates) the guidance commands for its acceleration with zero tracking error."""
+    """Start in trim on the reference (docs/paper_corrections.md, "initial state"): its position
+    and velocity, and the attitude (and attitude rates) that fly its acceleration with zero
+    tracking error (flightctl.flatness, the same corrected eq 31-33 the guidance inverts)."""
     a = reference.acceleration
     thrust_per_mass = math.sqrt(a[0] ** 2 + a[1] ** 2 + (a[2] + GRAVITY_MPS2) ** 2)
     phi, theta = attitude_from_acceleration(a[0], a[1], thrust_per_mass, reference.yaw)
@@ -42,6 +54,21 @@ def trim_on_reference(reference) -> list[float]:
                                                         thrust_per_mass)
     return trim_state(reference.position, reference.velocity, (phi, theta, reference.yaw),
                       (dphi, dtheta, reference.yaw_rate))
+
+
+STARTS = ("air", "ground")
+
+
+def initial_state(start: str, reference) -> list[float]:
+    """The plant's state at t = 0 for a flight whose first setpoint is ``reference``: ``air``, in
+    trim on it (:func:`trim_on_reference`); ``ground``, resting level at z = 0 below its x, y, with
+    its yaw."""
+    if start == "air":
+        return trim_on_reference(reference)
+    if start == "ground":
+        return trim_state((reference.position[0], reference.position[1], 0.0), (0.0, 0.0, 0.0),
+                          (0.0, 0.0, reference.yaw))
+    raise ValueError(f"start must be one of {STARTS}, not {start!r}")
 
 
 class Simulation:

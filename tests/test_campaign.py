@@ -1,4 +1,4 @@
-"""Monte Carlo campaigns (sim_bridge.campaign): spec validation, seed derivation and order
+"""Monte Carlo campaigns (sim_bridge.harness.campaign): spec validation, seed derivation and order
 independence, resume after an interruption, and small campaigns on Dask (a LocalCluster the
 command starts, and an existing cluster through --scheduler)."""
 import csv
@@ -14,9 +14,11 @@ import numpy as np
 import pytest
 
 from flightctl.param_decls import default_params
-from sim_bridge import campaign
-from sim_bridge.campaign_run import ResultStore, fly
-from sim_bridge.campaign_spec import SpecError, load_spec, plan, sim_seed, unit_samples
+from sim_bridge.harness import campaign
+from sim_bridge.harness.campaign_run import ResultStore, fly
+from sim_bridge.harness.campaign_spec import SpecError, load_spec, plan, sim_seed, unit_samples
+
+pytestmark = pytest.mark.closed_loop
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = ROOT / "params/paper.params"
@@ -289,7 +291,7 @@ def test_local_cluster_listens_on_loopback_only():
 
     import psutil
 
-    from sim_bridge.campaign_run import dask_client
+    from sim_bridge.harness.campaign_run import dask_client
 
     with dask_client(None, 1, log=lambda *a: None):
         me = psutil.Process(os.getpid())
@@ -359,12 +361,13 @@ def test_changed_threshold_rewrites_the_report_without_flying(reference, tmp_pat
     assert after > before
 
 
+@pytest.mark.e2e
 def test_interrupted_command_resumes(reference, cluster, tmp_path):
     """SIGINT (Ctrl-C) to the real command while it flies: it stops cleanly (its LocalCluster
     closed), and the same command started again finishes with the same table."""
     out = tmp_path / "out"
     results = out / "results.jsonl"
-    cmd = [sys.executable, "-m", "sim_bridge.campaign", str(reference["spec"]), "--out", str(out),
+    cmd = [sys.executable, "-m", "sim_bridge.harness.campaign", str(reference["spec"]), "--out", str(out),
            "--workers", "1", "--quiet", "--no-figures"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -418,6 +421,7 @@ GDN_KP_XY = { grid = [2.0, 8.0] }
     assert (out / "tune.png").stat().st_size > 1000
 
 
+@pytest.mark.e2e
 def test_help_says_what_it_does():
     out = subprocess.run([sys.executable, "-m", "flightctl.cli", "campaign", "--help"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

@@ -1,12 +1,15 @@
-"""Short closed-loop flights: the controller on the true plant, in process (sim_bridge.runner)."""
+"""Short closed-loop flights: the controller on the true plant, in process (sim_bridge.harness.runner)."""
 import numpy as np
 import pytest
 
 from flightctl.param_decls import default_params
 from flightctl.trajectory import Hover, PaperTrajectory
 from sim_bridge.param_decls import default_sim_params
-from sim_bridge.runner import control_divider, run_flight
-from sim_bridge.scenarios import apply_condition
+from sim_bridge.harness.runner import run_flight
+from sim_bridge.simulation import control_divider
+from sim_bridge.harness.scenarios import apply_condition
+
+pytestmark = pytest.mark.closed_loop
 
 
 def condition(name, seed=0, **changes):

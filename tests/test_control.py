@@ -10,10 +10,16 @@ from flightctl.constants import GRAVITY_MPS2 as G
 from flightctl.control.elm import ExtremeLearningMachine
 from flightctl.control.model import AttitudeAltitudeModel, NominalVehicle
 from flightctl.control.ndo import CompositeLearningNdo, NdoGains
-from flightctl.control.quad import Measurement, QuadController, ndo_gains_from_params
+from flightctl.control.px4_pid import Px4CascadedPid
+from flightctl.control.quad import QuadController, ndo_gains_from_params, translational_divider
+from flightctl.control.types import (ControllerStatus, ControlOutput, LearningLoopStatus, Measurement,
+                                    measurement_is_valid, measurement_problem)
+from flightctl.geometry import rotor_command
 from flightctl.param_decls import default_params
 from flightctl.rotations import euler_to_quat
 from flightctl.trajectory import Hover, PaperTrajectory
+
+pytestmark = pytest.mark.unit
 
 NAN = float("nan")
 
@@ -297,7 +303,7 @@ def test_nan_state_never_gives_nan_thrust(bad):
 @pytest.mark.parametrize("field", ["position", "velocity", "quaternion", "rates", "all"])
 def test_nan_measurement_never_gives_nan_rotor_command(field):
     traj = PaperTrajectory()
-    ctrl = QuadController(default_params().as_dict(), traj)
+    ctrl = QuadController(default_params().as_dict())
     good = dict(position=(0.0, 0.0, 8.0), velocity=(0.0, 0.0, 0.0),
                 quaternion=euler_to_quat(0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0))
     for k in range(40):
@@ -305,31 +311,63 @@ def test_nan_measurement_never_gives_nan_rotor_command(field):
         if k in (0, 5, 20):
             for name in (good if field == "all" else [field]):
                 m[name] = tuple(NAN for _ in good[name])
-        out = ctrl.step(Measurement(**m), k * 0.001, 0.001)
+        out = ctrl.step(Measurement(**m), traj.sample(k * 0.001), 0.001)
         check_thrusts(out.thrusts)
         assert all(math.isfinite(c) and 0.0 <= c <= 1.0 for c in out.rotor_commands)
         assert out.rotor_commands == pytest.approx([math.sqrt(t / 4.0) for t in out.thrusts])
 
 
 def test_controller_recovers_after_one_nan_measurement():
-    ctrl = QuadController(default_params().as_dict(), Hover((0.0, 0.0, 8.0), 10.0))
+    traj = Hover((0.0, 0.0, 8.0), 10.0)
+    ctrl = QuadController(default_params().as_dict())
     good = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), euler_to_quat(0.0, 0.0, 0.0),
                        (0.0, 0.0, 0.0))
     bad = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), (NAN,) * 4, (0.0, 0.0, 0.0))
     for k in range(5):
-        ctrl.step(good, k * 0.001, 0.001)
-    ctrl.step(bad, 0.005, 0.001)
+        ctrl.step(good, traj.sample(k * 0.001), 0.001)
+    ctrl.step(bad, traj.sample(0.005), 0.001)
+    assert ctrl.status().rejected_measurements == 1
     for k in range(6, 206):
-        out = ctrl.step(good, k * 0.001, 0.001)
-    assert ctrl.inner.state_is_finite()
+        out = ctrl.step(good, traj.sample(k * 0.001), 0.001)
+    assert ctrl.inner.state_is_finite() and ctrl.state_is_finite()
     assert out.thrusts == pytest.approx([0.58 * 9.81 / 4] * 4, rel=0.1)
 
 
+def test_measurement_validity_is_on_the_quaternion_norm():
+    """| |q| - 1 | <= q_tol (the norm, not its square): 1.0008 passes at 1e-3 although
+    |q|^2 - 1 = 0.0016 does not; the reasons are the guard's names."""
+    def m(q, position=(0.0, 0.0, 8.0)):
+        return Measurement(position, (0.0, 0.0, 0.0), q, (0.0, 0.0, 0.0))
+    assert measurement_is_valid(m((1.0008, 0.0, 0.0, 0.0)))                  # default q_tol 1e-3
+    assert measurement_problem(m((1.0012, 0.0, 0.0, 0.0))) == "quaternion"
+    assert measurement_problem(m((0.0, 0.0, 0.0, 0.9989))) == "quaternion"
+    assert measurement_is_valid(m((0.0, 0.6, 0.0, 0.8)))
+    assert measurement_is_valid(m((1.05, 0.0, 0.0, 0.0)), q_tol=0.06)
+    assert not measurement_is_valid(m((1.05, 0.0, 0.0, 0.0)), q_tol=0.04)
+    assert measurement_problem(m((1.0, 0.0, 0.0, 0.0))) == ""
+    assert measurement_problem(m((NAN, 0.0, 0.0, 0.0))) == "non_finite"
+    assert measurement_problem(m((1.0, 0.0, 0.0, 0.0), (0.0, float("inf"), 8.0))) == "non_finite"
+    assert measurement_problem(m((1.0, 0.0, 0.0))) == "non_finite"            # three numbers
+    assert measurement_problem(Measurement(None, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3)) == "non_finite"
+
+
+@pytest.mark.parametrize("make", [QuadController, lambda p: Px4CascadedPid(p, "px4")])
+def test_controllers_check_the_quaternion_with_fs_q_tol(make):
+    """A controller rejects (holds) a sample by the parameters' FS_Q_TOL."""
+    q = (1.005, 0.0, 0.0, 0.0)  # | |q| - 1 | = 0.005
+    sample = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), q, (0.0, 0.0, 0.0))
+    ref = Hover((0.0, 0.0, 8.0), 10.0).sample(0.0)
+    for tol, rejected in ((0.01, 0), (0.001, 1)):
+        c = make({**default_params().as_dict(), "FS_Q_TOL": tol})
+        c.step(sample, ref, 0.001)
+        assert c.status().rejected_measurements == rejected
+
+
 def hover_thrusts(yaw_ref, yaw_measured):
-    ctrl = QuadController(default_params().as_dict(), Hover((0.0, 0.0, 8.0), 10.0, yaw=yaw_ref))
+    ctrl = QuadController(default_params().as_dict())
     m = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), euler_to_quat(0.0, 0.0, yaw_measured),
                     (0.0, 0.0, 0.0))
-    return ctrl.step(m, 0.0, 0.001).thrusts
+    return ctrl.step(m, Hover((0.0, 0.0, 8.0), 10.0, yaw=yaw_ref).sample(0.0), 0.001).thrusts
 
 
 def test_yaw_error_sign_away_from_the_wrap():
@@ -344,3 +382,142 @@ def test_yaw_error_is_wrapped_across_pi():
     """The same physical situation as above, 0.015 rad across the +-pi seam."""
     near_seam = hover_thrusts(math.pi - 0.01, -math.pi + 0.005)
     assert near_seam == pytest.approx(hover_thrusts(0.49, 0.505), abs=1e-6)
+
+
+def test_state_is_finite_reports_a_poisoned_state_after_the_next_step():
+    """flightctl/control/ndo.py: state_is_finite() is the flag of the last step(); a state made
+    non-finite from outside between steps is reported by the step after (every state reaches
+    eq 25 or is summed there), and reset() clears it."""
+    xi, zero = [8.0, 0.0, 0.0, 0.0], [0.0] * 4
+    for name in ("xi_hat", "xi_hat_dot", "eta", "error_integral", "observer_error_integral", "weights"):
+        ctrl, _ = paper_model_ndo()
+        for _ in range(3):
+            ctrl.step(xi, zero, xi, zero, zero, 0.001)
+        assert ctrl.state_is_finite()
+        if name == "weights":
+            ctrl.weights[0, 1] = NAN
+        else:
+            getattr(ctrl, name)[1] = NAN
+        assert ctrl.state_is_finite(), name  # not yet: the flag is the last step's
+        check_thrusts(ctrl.step(xi, zero, xi, zero, zero, 0.001))
+        assert not ctrl.state_is_finite(), name
+        ctrl.reset()
+        assert ctrl.state_is_finite()
+        ctrl.step(xi, zero, xi, zero, zero, 0.001)
+        assert ctrl.state_is_finite(), name
+
+
+# --- the controller contract (flightctl.control.types.Controller) ----------------------------------
+
+CONTROLLER_KINDS = {"ndo": lambda p: QuadController(p), "px4_pid": lambda p: Px4CascadedPid(p, "px4")}
+CONTRACT_REF = Hover((0.5, -0.3, 8.0), 10.0, yaw=0.2).sample(0.0)
+# near the reference, slightly off in every state: a step that really computes something, with
+# every rotor inside its range
+CONTRACT_M = Measurement((0.51, -0.305, 7.99), (0.01, -0.005, 0.004),
+                         euler_to_quat(0.002, -0.003, 0.203), (0.004, -0.002, 0.001))
+
+
+def contract_controller(kind):
+    return CONTROLLER_KINDS[kind](default_params().as_dict())
+
+
+def check_output(out):
+    assert isinstance(out, ControlOutput)
+    assert len(out.rotor_commands) == 4 and len(out.thrusts) == 4
+    assert all(math.isfinite(u) and 0.0 <= u <= 1.0 for u in out.rotor_commands)
+    assert out.rotor_commands == [rotor_command(t, 4.0) for t in out.thrusts]
+
+
+@pytest.mark.parametrize("kind", CONTROLLER_KINDS)
+def test_controller_contract(kind):
+    c = contract_controller(kind)
+    out = c.step(CONTRACT_M, CONTRACT_REF, 0.001, freeze=False)
+    check_output(out)
+    assert out.reference is CONTRACT_REF
+    assert not out.saturated
+    st = c.status()
+    assert isinstance(st, ControllerStatus) and st.kind == c.kind == kind
+    assert st.rejected_measurements == 0
+    if kind == "ndo":
+        assert isinstance(st.inner, LearningLoopStatus) and len(st.inner.observer_error) == 4
+        assert isinstance(st.translational, LearningLoopStatus)  # TRN_EN = 1 by default
+        assert st.translational_updates == 1
+    else:
+        assert st.inner is None and st.translational is None
+    assert c.state_is_finite()
+    for k in range(1, 50):  # and on along the mission, frozen or not
+        check_output(c.step(CONTRACT_M, PaperTrajectory().sample(k * 0.001), 0.001, freeze=k % 2 == 0))
+    assert c.state_is_finite()
+
+
+@pytest.mark.parametrize("kind", ["ndo", "px4_pid"])
+def test_reset_then_step_equals_a_fresh_controllers_first_step(kind):
+    first = contract_controller(kind).step(CONTRACT_M, CONTRACT_REF, 0.001)
+    c = contract_controller(kind)
+    away = Measurement((0.4, 0.3, 7.5), (0.6, -0.4, 0.3), euler_to_quat(0.1, 0.05, 0.3), (0.2, -0.1, 0.1))
+    traj = PaperTrajectory()
+    for k in range(300):
+        c.step(away, traj.sample(k * 0.001), 0.001)
+    c.reset()
+    again = c.step(CONTRACT_M, CONTRACT_REF, 0.001)
+    assert again.thrusts == first.thrusts and again.rotor_commands == first.rotor_commands
+    assert again.attitude_reference == first.attitude_reference
+    assert c.state_is_finite()
+
+
+def test_reset_then_step_equals_a_fresh_first_step_in_the_paper_architecture():
+    """The same with TRN_EN = 0 (no command filter to start): exact."""
+    p = {**default_params().as_dict(), "TRN_EN": 0}
+    first = QuadController(p).step(CONTRACT_M, CONTRACT_REF, 0.001)
+    c = QuadController(p)
+    traj = PaperTrajectory()
+    for k in range(300):
+        c.step(Measurement((0.4, 0.3, 7.5), (0.6, -0.4, 0.3), euler_to_quat(0.1, 0.05, 0.3),
+                           (0.2, -0.1, 0.1)), traj.sample(k * 0.001), 0.001)
+    c.reset()
+    again = c.step(CONTRACT_M, CONTRACT_REF, 0.001)
+    assert again.thrusts == first.thrusts and again.attitude_reference == first.attitude_reference
+
+
+@pytest.mark.parametrize("name, value", [("NN_HIDDEN", 21), ("NN_SEED", 2), ("TRN_HIDDEN", 21),
+                                         ("TRN_SEED", 5), ("LOOP_RATE_HZ", 500.0),
+                                         ("TRN_RATE_HZ", 300.0)])
+def test_quad_controller_refuses_a_change_it_cannot_take(name, value):
+    p = default_params().as_dict()
+    c = QuadController(p)
+    c.step(CONTRACT_M, CONTRACT_REF, 0.001)
+    assert p[name] != value
+    with pytest.raises(ValueError):
+        c.apply_params({**p, name: value})
+    assert c.params == p  # nothing changed
+    fresh = QuadController(p)
+    fresh.step(CONTRACT_M, CONTRACT_REF, 0.001)
+    # and the controller flies on exactly as one that was never asked
+    assert c.step(CONTRACT_M, CONTRACT_REF, 0.001).thrusts == fresh.step(CONTRACT_M, CONTRACT_REF, 0.001).thrusts
+
+
+def test_translational_divider():
+    assert translational_divider(1000, 250) == 4
+    assert translational_divider(1000, 1000) == 1
+    assert translational_divider(250, 250) == 1
+    for loop_hz, trn_hz in ((250, 500), (1000, 300), (1000, 1500)):
+        with pytest.raises(ValueError):
+            translational_divider(loop_hz, trn_hz)
+    p = default_params().as_dict()
+    assert (p["LOOP_RATE_HZ"], p["TRN_RATE_HZ"]) == (1000.0, 250.0)  # the declared defaults: 4
+    with pytest.raises(ValueError):
+        QuadController({**p, "LOOP_RATE_HZ": 250.0, "TRN_RATE_HZ": 500.0})
+
+
+def test_one_translational_update_per_step_when_the_rates_are_equal():
+    c = QuadController({**default_params().as_dict(), "LOOP_RATE_HZ": 250.0, "TRN_RATE_HZ": 250.0,
+                        "TRN_EN": 1})
+    traj = PaperTrajectory()
+    for k in range(37):
+        c.step(CONTRACT_M, traj.sample(k / 250.0), 1.0 / 250.0)
+        assert c.status().translational_updates == k + 1
+    # and at the defaults (1000 / 250 Hz) one every 4 steps
+    c = QuadController(default_params().as_dict())
+    for k in range(37):
+        c.step(CONTRACT_M, traj.sample(k * 0.001), 0.001)
+    assert c.status().translational_updates == 10  # steps 0, 4, ..., 36

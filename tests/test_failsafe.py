@@ -25,6 +25,8 @@ from flightctl.modes import Mode
 from flightctl.param_decls import default_params
 from ports import free_port
 
+pytestmark = pytest.mark.e2e
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER, SIM_PAPER = ROOT / "params" / "paper.params", ROOT / "params" / "sim_paper.params"
 RATE_HZ = 250

@@ -6,10 +6,13 @@ import random
 
 import pytest
 
+from flightctl import atmosphere as atm
 from flightctl import frames as fr
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.rotations import euler_to_quat, mat_t_vec, mat_vec, quat_multiply, quat_normalize, \
     quat_to_euler, quat_to_matrix
+
+pytestmark = pytest.mark.unit
 
 C = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))  # Rx(pi)
 
@@ -221,24 +224,24 @@ def test_gps_ground_speed_and_course():
 
 
 def test_isa_pressure_table_values():
-    assert fr.isa_pressure_hpa(0.0) == pytest.approx(1013.25)
-    assert fr.isa_pressure_hpa(1000.0) == pytest.approx(898.75, abs=0.05)   # ISA table
-    assert fr.isa_pressure_hpa(11000.0) == pytest.approx(226.32, abs=0.05)  # tropopause
-    assert fr.isa_temperature_degc(0.0) == pytest.approx(15.0)
-    assert fr.isa_temperature_degc(1000.0) == pytest.approx(8.5)
+    assert atm.isa_pressure_hpa(0.0) == pytest.approx(1013.25)
+    assert atm.isa_pressure_hpa(1000.0) == pytest.approx(898.75, abs=0.05)   # ISA table
+    assert atm.isa_pressure_hpa(11000.0) == pytest.approx(226.32, abs=0.05)  # tropopause
+    assert atm.isa_temperature_degc(0.0) == pytest.approx(15.0)
+    assert atm.isa_temperature_degc(1000.0) == pytest.approx(8.5)
 
 
 def test_isa_pressure_altitude_round_trip_and_resolution():
     for h in (0.0, 488.0, 500.5, 3000.0):
-        assert fr.isa_pressure_altitude_m(fr.isa_pressure_hpa(h)) == pytest.approx(h, abs=1e-6)
+        assert atm.isa_pressure_altitude_m(atm.isa_pressure_hpa(h)) == pytest.approx(h, abs=1e-6)
     # about 0.113 hPa per metre near the PX4 home: a 1 m climb is visible to the barometer
-    assert fr.isa_pressure_hpa(488.0) - fr.isa_pressure_hpa(489.0) == pytest.approx(0.113, abs=0.003)
+    assert atm.isa_pressure_hpa(488.0) - atm.isa_pressure_hpa(489.0) == pytest.approx(0.113, abs=0.003)
 
 
 # ---- magnetometer --------------------------------------------------------------------------
 
 def test_earth_field_points_north_and_down_at_the_default_home():
-    b = fr.EARTH_FIELD_NED_GAUSS
+    b = atm.EARTH_FIELD_NED_GAUSS
     assert math.sqrt(sum(c * c for c in b)) == pytest.approx(0.48)
     assert b[0] > 0.0 and b[2] > 0.0
     assert math.degrees(math.atan2(b[2], math.hypot(b[0], b[1]))) == pytest.approx(63.6)
@@ -246,9 +249,9 @@ def test_earth_field_points_north_and_down_at_the_default_home():
 
 def test_magnetometer_in_body_frd():
     b = (0.2, 0.01, 0.43)
-    assert fr.mag_body_frd_gauss((1.0, 0.0, 0.0, 0.0), b) == approx(b)
+    assert atm.mag_body_frd_gauss((1.0, 0.0, 0.0, 0.0), b) == approx(b)
     q_east = euler_to_quat(0.0, 0.0, math.pi / 2)  # nose east: front sees east, right sees south
-    assert fr.mag_body_frd_gauss(q_east, b) == approx((0.01, -0.2, 0.43))
+    assert atm.mag_body_frd_gauss(q_east, b) == approx((0.01, -0.2, 0.43))
     for q in random_quats(5, seed=6):
-        m = fr.mag_body_frd_gauss(q)
+        m = atm.mag_body_frd_gauss(q)
         assert math.sqrt(sum(c * c for c in m)) == pytest.approx(0.48)

@@ -3,6 +3,8 @@ paper flight at 2,000 packets per second, is the tool's default; its figures are
 and the link's rule that one bad datagram is one count."""
 from __future__ import annotations
 
+import pytest
+
 import json
 import random
 import socket
@@ -12,6 +14,8 @@ import time
 from pathlib import Path
 
 from flightctl.link import MavLink, mavlink
+
+pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parent.parent
 

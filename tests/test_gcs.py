@@ -14,9 +14,8 @@ from types import SimpleNamespace
 import pytest
 
 from flightctl import frames
-from flightctl.control.guidance import AttitudeReference
-from flightctl.control.ndo import NdoStatus
-from flightctl.control.quad import ControlOutput, Measurement
+from flightctl.control.types import (AttitudeReference, ControllerStatus, ControlOutput, LearningLoopStatus,
+                                     Measurement, Reference)
 from flightctl.gcs import GroundStation, landed_state, pwm_us
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import LoopStats
@@ -24,7 +23,8 @@ from flightctl.messages import StateSample
 from flightctl.param_decls import DECLARATIONS
 from flightctl.params import Param, ParamSet
 from flightctl.rotations import euler_to_quat
-from flightctl.trajectory import Reference
+
+pytestmark = pytest.mark.unit
 
 WAIT_S = 2.0
 GCS_SYS, GCS_COMP = 255, 190
@@ -45,9 +45,12 @@ class FakeLoop:
                                      acceleration=(0.0, 0.0, 0.0), thrust_per_mass=9.81, tilt_clamped=False)
         self.last_output = ControlOutput([1.0, 1.44, 1.96, 2.56], [0.5, 0.6, 0.7, 0.8], reference, attitude,
                                          (3.0, 0.0, 0.0, 0.3), (0.6, 0, 0, 0), False)
-        status = NdoStatus(observer_error=[0.01, 0.02, 0.03, 0.04], nn_estimate=[1.0, 2.0, 3.0, 4.0],
-                           disturbance_estimate=[-1.0, -2.0, -3.0, -4.0])
-        self.controller = SimpleNamespace(inner=SimpleNamespace(status=status, weight_norm=lambda: 1.5))
+        inner = LearningLoopStatus(observer_error=(0.01, 0.02, 0.03, 0.04), filtered_error=(0.0,) * 4,
+                                   filtered_observer_error=(0.0,) * 4, nn_estimate=(1.0, 2.0, 3.0, 4.0),
+                                   disturbance_estimate=(-1.0, -2.0, -3.0, -4.0), weight_norm=1.5,
+                                   saturated=False, frozen=False)
+        status = ControllerStatus("ndo", inner=inner)
+        self.controller = SimpleNamespace(status=lambda: status, state_is_finite=lambda: True)
         self.stats = LoopStats()
         for latency_us in (100, 200, 300):
             self.stats.record(0, 0, latency_us * 1000, None)

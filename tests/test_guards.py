@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from flightctl.control.quad import Measurement, QuadController
+from flightctl.control.quad import QuadController
+from flightctl.control.types import Measurement
 from flightctl.guards import SampleGuard, hover_commands, safe_commands
 from flightctl.link import mavlink
 from flightctl.loop import FlightLoop, LoopOptions
@@ -21,9 +22,12 @@ from flightctl.modes import Facts, Mode, ModeMachine, arming_refusal, level_and_
 from flightctl.param_decls import default_params
 from flightctl.rotations import euler_to_quat
 from flightctl.trajectory import Hover, PaperTrajectory
+from flightctl.vehicle_io import MavlinkVehicle
 from sim_bridge.param_decls import default_sim_params
 from sim_bridge.sim_messages import sample_messages
 from sim_bridge.simulation import Simulation, trim_on_reference
+
+pytestmark = pytest.mark.unit
 
 RATE_HZ = 250.0
 PERIOD_US = 4000
@@ -51,6 +55,9 @@ class FakeVehicle:
 
     def send(self, msg):
         return True
+
+    def describe(self):
+        return "the fake vehicle"
 
     def send_batch(self, msgs):
         for m in msgs:
@@ -98,7 +105,7 @@ def fly(corrupt=None, steps=100, params=None, mission=None, initial=None, hook=N
     mission = Truncated(mission or PaperTrajectory(), steps / RATE_HZ)
     vehicle = FakeVehicle(initial or trim_on_reference(PaperTrajectory().sample(0.0)), corrupt, samples or steps)
     gcs = FakeGcs()
-    loop = FlightLoop(vehicle, params or paper_params(), mission,
+    loop = FlightLoop(MavlinkVehicle(vehicle, lockstep=True), params or paper_params(), mission,
                       LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True), gcs=gcs)
     if hook is not None:
         original = loop._act
@@ -200,9 +207,9 @@ def test_non_finite_controller_state_resets_to_the_pid_baseline_with_an_alarm():
             loop.controller.inner.weights[3, 1] = math.nan
             loop.controller.inner.eta[0] = math.inf
             # the PID baseline: a fresh controller's first step on this sample (W = eta = 0)
-            fresh = QuadController(loop.params, loop.trajectory)
+            fresh = QuadController(loop.params)
             t = (s.time_usec - loop.t0_usec) * 1e-6
-            poisoned["baseline"] = fresh.step(s.measurement, t, 1.0 / RATE_HZ).rotor_commands
+            poisoned["baseline"] = fresh.step(s.measurement, loop.trajectory.sample(t), 1.0 / RATE_HZ).rotor_commands
         if k == 61:
             poisoned["after"] = loop.last_output.rotor_commands
             poisoned["weights_finite"] = loop.controller.inner.state_is_finite()
@@ -222,11 +229,11 @@ def test_adaptation_is_frozen_when_asked_landed_and_runs_otherwise():
     params = paper_params()
     hover = Hover((0.0, 0.0, 1.0), 10.0)
     m = Measurement((0.0, 0.0, 0.999), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    frozen, free = QuadController(params, hover), QuadController(params, hover)
+    frozen, free = QuadController(params), QuadController(params)
     for i in range(20):
         assert not free.inner.status.saturated
-        frozen.step(m, i / RATE_HZ, 1.0 / RATE_HZ, freeze=True)
-        free.step(m, i / RATE_HZ, 1.0 / RATE_HZ)
+        frozen.step(m, hover.sample(i / RATE_HZ), 1.0 / RATE_HZ, freeze=True)
+        free.step(m, hover.sample(i / RATE_HZ), 1.0 / RATE_HZ)
     assert frozen.inner.weight_norm() == 0.0 and frozen.inner.eta == [0.0] * 4
     assert frozen.inner.error_integral == [0.0] * 4
     assert free.inner.weight_norm() > 0.0 and any(v != 0.0 for v in free.inner.eta)
@@ -284,6 +291,7 @@ def test_arming_refusals_and_the_disarm_in_flight_rule():
     assert machine.request("force_disarm", flying)[0] and machine.mode is Mode.DISARMED
 
 
+@pytest.mark.e2e
 def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in_flight(tmp_path):
     """A ground start without auto-arm: a parameter set that cannot hover is refused (COMMAND_ACK
     DENIED and a STATUSTEXT saying why); fixed, the vehicle arms and takes off; a plain disarm in
@@ -364,7 +372,7 @@ def test_a_resent_lockstep_sample_is_answered_again_not_recomputed():
             return super().poll(timeout)
 
     vehicle = Lossy(trim_on_reference(PaperTrajectory().sample(0.0)), n_samples=60)
-    loop = FlightLoop(vehicle, paper_params(), Truncated(PaperTrajectory(), 60 / RATE_HZ),
+    loop = FlightLoop(MavlinkVehicle(vehicle, lockstep=True), paper_params(), Truncated(PaperTrajectory(), 60 / RATE_HZ),
                       LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True), gcs=FakeGcs())
     summary = loop.run()
     assert summary["resent_answers"] == 1 and summary["steps"] == 60 and summary["end"] == "completed"

@@ -6,18 +6,21 @@ import numpy as np
 import pytest
 
 from flightctl.constants import GRAVITY_MPS2 as G
-from flightctl.control.guidance import (Guidance, GuidanceGains, attitude_from_acceleration,
-                                        attitude_reference_derivatives)
-from flightctl.control.quad import Measurement, QuadController
+from flightctl.control.guidance import Guidance, GuidanceGains
+from flightctl.control.quad import QuadController
+from flightctl.control.types import Measurement, Reference
+from flightctl.flatness import attitude_from_acceleration, attitude_reference_derivatives
 from flightctl.param_decls import default_params
 from flightctl.rotations import body_rates_to_euler_rates, quat_to_euler
-from flightctl.trajectory import PaperTrajectory, Reference
+from flightctl.trajectory import PaperTrajectory
 from sim_bridge.simulation import trim_on_reference
+
+pytestmark = pytest.mark.unit
 
 
 def eq1_horizontal(phi, theta, psi, thrust_per_mass):
     """Rows 1-2 of eq 1 (no disturbance): the horizontal acceleration of attitude and T/m."""
-    cphi, sphi, cth, sth = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    cphi, sphi, sth = math.cos(phi), math.sin(phi), math.sin(theta)
     cpsi, spsi = math.cos(psi), math.sin(psi)
     return (thrust_per_mass * (cphi * sth * cpsi + sphi * spsi),
             thrust_per_mass * (cphi * sth * spsi - sphi * cpsi))
@@ -117,9 +120,9 @@ def test_trim_start_is_what_guidance_commands(t0):
     assert (ref.velocity[2], dphi, dtheta, dpsi) == pytest.approx(att.xi_dot, abs=1e-12)
     assert abs(phi) + abs(theta) > 0.01  # the paper's start is not level
     # the full controller on that state: zero tracking error, near-trim thrust
-    ctrl = QuadController(default_params().as_dict(), traj)
+    ctrl = QuadController(default_params().as_dict())
     out = ctrl.step(Measurement(tuple(state[0:3]), tuple(state[3:6]), tuple(state[6:10]),
-                                tuple(state[10:13])), t0, 0.001)
+                                tuple(state[10:13])), ref, 0.001)
     assert ctrl.inner.status.error == pytest.approx([0.0] * 4, abs=1e-12)
     assert ctrl.inner.status.filtered_error == pytest.approx([0.0] * 4, abs=1e-10)
     assert not out.saturated

@@ -14,6 +14,8 @@ import pytest
 
 from flightctl.link import DROP_REASONS, LinkClosedError, MavLink, PortInUseError, mavlink
 
+pytestmark = pytest.mark.unit
+
 WAIT_S = 2.0
 KEY = bytes(range(32))
 

@@ -18,8 +18,10 @@ import pytest
 from flightctl.param_decls import default_params
 from flightctl.trajectory import PaperTrajectory
 from sim_bridge.param_decls import default_sim_params
-from sim_bridge.runner import run_flight
+from sim_bridge.harness.runner import run_flight
 from ports import free_port
+
+pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "params" / "paper.params"

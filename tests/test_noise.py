@@ -7,6 +7,8 @@ import pytest
 from flightctl.rotations import euler_to_quat, quat_conjugate, quat_multiply
 from sim_bridge.noise import BandLimitedWhiteNoise, SensorNoise
 
+pytestmark = pytest.mark.physics
+
 TS, POWER = 0.01, 4e-3  # DESIGN.md section 3's process noise
 
 

@@ -16,6 +16,8 @@ from flightctl.params import ParamFileError
 from sim_bridge.param_decls import default_sim_params
 from ports import free_port
 
+pytestmark = pytest.mark.unit
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -33,6 +35,7 @@ def test_every_declaration_is_complete_and_its_default_in_range(factory):
         assert len(p.name) <= 16 and p.name == p.name.upper()
 
 
+@pytest.mark.e2e
 def test_generated_files_are_in_step_with_the_declarations():
     proc = run(["tools/gen_params.py", "--check"])
     assert proc.returncode == 0, proc.stderr
@@ -72,6 +75,7 @@ def test_bad_file_is_rejected_with_file_line_and_changes_nothing(tmp_path):
     assert params.as_dict() == before
 
 
+@pytest.mark.e2e
 def test_params_cli_check_diff_export(tmp_path):
     ok = run(["-m", "flightctl.cli", "params", "check", "params/paper.params"])
     assert ok.returncode == 0 and "all valid" in ok.stdout
@@ -106,6 +110,7 @@ def _param_values(link, timeout=3.0, want=None):
     return out
 
 
+@pytest.mark.e2e
 def test_ground_station_tunes_a_flying_controller(tmp_path):
     from flightctl.link import MavLink
     gcs_port = free_port()

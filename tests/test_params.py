@@ -6,6 +6,8 @@ import pytest
 from flightctl.params import (MAV_INT32, MAV_REAL32, Param, ParamError, ParamFileError,
                               ParamSet, f32, markdown_table)
 
+pytestmark = pytest.mark.unit
+
 DECLS = (
     Param("NDO_K1", "REAL32", 2.0, 0.0, 100.0, "1/s", "Observer gain k1"),
     Param("NDO_LAM1_Z", "REAL32", 0.1, 0.0, 10.0, "1/s", "lambda1, z axis"),

@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 
 from flightctl.constants import GRAVITY_MPS2 as G
 from flightctl.control.model import AttitudeAltitudeModel, NominalVehicle
-from flightctl.geometry import allocation_matrix, rotor_geometry
+from flightctl.geometry import allocation_matrix, rotor_command, rotor_geometry, rotor_thrust
 from flightctl.rotations import euler_to_quat, quat_to_matrix
 from sim_bridge.param_decls import default_sim_params
 from sim_bridge.physics.aero import aerodynamic_disturbance, ground_effect_ratio
@@ -19,6 +19,8 @@ from sim_bridge.physics.plant import Plant, trim_state
 from sim_bridge.physics.rigid_body import rk4_step, rotor_wrench, state_derivative
 from sim_bridge.physics.vehicle import VehicleParams
 from sim_bridge.simulation import Simulation
+
+pytestmark = pytest.mark.physics
 
 DT = 0.001
 FAR = 1.0e5  # m: so far from the ground that K_g - 1 = r^2 / (16 z^2) ~ 6e-13 is invisible
@@ -377,6 +379,22 @@ def test_motor_first_order_lag():
     sim = Simulation(params, initial_state=level_state(20.0))
     sim.step([0.8] * 4)
     assert sim.plant.rotor_speed == [0.8] * 4
+
+
+def test_plant_and_controller_share_the_motor_curve():
+    """flightctl.geometry's T = T_max u^2 (rotor_command / rotor_thrust) is the curve the plant
+    flies: a commanded thrust is the thrust the plant's rotors give (no lag), for every u."""
+    t_max = VEH.thrust_max
+    for thrust in (0.0, 0.1, HOVER_T, 2.5, t_max):
+        u = rotor_command(thrust, t_max)
+        assert u == pytest.approx(command_for(thrust), rel=1e-15, abs=0.0)
+        assert rotor_thrust(u, t_max) == pytest.approx(thrust, rel=1e-12, abs=1e-15)
+        plant = Plant(VEH, level_state(50.0))
+        plant.step([u] * 4, dt=DT)
+        assert plant.thrusts() == pytest.approx((thrust,) * 4, rel=1e-12, abs=1e-15)
+    # outside [0, T_max] the command clips; a non-finite thrust commands 0
+    assert rotor_command(-1.0, t_max) == 0.0 and rotor_command(float("nan"), t_max) == 0.0
+    assert rotor_command(2.0 * t_max, t_max) == 1.0 and rotor_command(float("inf"), t_max) == 1.0
 
 
 def test_non_finite_rotor_commands_never_reach_the_physics():

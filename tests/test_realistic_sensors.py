@@ -9,16 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightctl.control.quad import ControlOutput
+from flightctl.control.types import AttitudeReference, ControllerStatus, ControlOutput
 from flightctl.param_decls import default_params
 from flightctl.trajectory import Hover, PaperTrajectory
 from sim_bridge.param_decls import default_sim_params
-from sim_bridge.runner import run_flight
-from sim_bridge.scenarios import SENSOR_CONDITIONS, apply_condition, apply_sensor_condition
+from sim_bridge.harness.runner import run_flight
+from sim_bridge.harness.scenarios import SENSOR_CONDITIONS, apply_condition, apply_sensor_condition
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
 import realistic_sensors  # noqa: E402
+
+pytestmark = pytest.mark.closed_loop
 
 
 def sensor_flight(condition, seconds, params=None, seed=1, **kw):
@@ -90,24 +92,33 @@ def test_px4_pid_flies_through_the_runner():
 
 def test_rms_thrust_change_is_the_rms_per_step_change_of_each_rotor():
     class Alternating:
-        """Rotor thrusts a, b, a, b, ... (N): every step changes each rotor by |a - b|."""
+        """Rotor thrusts a, b, a, b, ... (N): every step changes each rotor by |a - b|.  A
+        controller by the contract of flightctl.control.types (the reference is handed in)."""
 
-        def __init__(self, params, trajectory):
-            self.trajectory, self.k = trajectory, 0
-            from flightctl.control.quad import nominal_vehicle_from_params
-            from flightctl.control.model import AttitudeAltitudeModel
-            self.model = AttitudeAltitudeModel(nominal_vehicle_from_params(params))
+        kind = "alternating"
 
-        def step(self, m, t, dt):
+        def __init__(self, params):
+            self.k = 0
+
+        def step(self, m, ref, dt, freeze=False):
             self.k += 1
             thrusts = [1.3 if self.k % 2 else 1.5] * 4
-            ref = self.trajectory.sample(t)
-            att = Hover(ref.position).sample(0.0)
-            from flightctl.control.guidance import AttitudeReference
-            a = AttitudeReference((att.position[2], 0.0, 0.0, 0.0), (0.0,) * 4, (0.0,) * 4,
+            a = AttitudeReference((ref.position[2], 0.0, 0.0, 0.0), (0.0,) * 4, (0.0,) * 4,
                                   (0.0,) * 3, 9.81, False)
             return ControlOutput(thrusts, [math.sqrt(x / 4.0) for x in thrusts], ref, a,
                                  (m.position[2], 0.0, 0.0, 0.0), (0.0,) * 4, False)
+
+        def reset(self):
+            pass
+
+        def apply_params(self, params):
+            pass
+
+        def status(self):
+            return ControllerStatus(self.kind)
+
+        def state_is_finite(self):
+            return True
 
     r = run_flight(default_params().as_dict(), default_sim_params().as_dict(), Hover((0, 0, 5)),
                    duration=0.05, controller=Alternating)
@@ -144,6 +155,7 @@ def test_report_shape_and_first_failure():
     assert realistic_sensors.first_divergence(sweep) == "20 ms"
 
 
+@pytest.mark.e2e
 def test_tool_help():
     proc = subprocess.run([sys.executable, "tools/realistic_sensors.py", "--help"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)

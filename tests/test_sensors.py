@@ -11,6 +11,8 @@ from sim_bridge.sensors import PRESETS, EstimatorOutputModel, GaussMarkov, Senso
 from sim_bridge.simulation import Simulation, trim_on_reference
 from flightctl.trajectory import PaperTrajectory
 
+pytestmark = pytest.mark.physics
+
 STILL = ((1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
 

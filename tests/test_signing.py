@@ -18,9 +18,12 @@ from pathlib import Path
 
 import pytest
 
-from flightctl.link import LinkError, MavLink, load_signing_key, mavlink
+from flightctl.link import LinkError, MavLink, mavlink
+from flightctl.signing import load_signing_key
 from test_gcs import GCS_COMP, GCS_SYS, Harness
 from ports import free_port
+
+pytestmark = pytest.mark.unit
 
 ROOT = Path(__file__).resolve().parent.parent
 KEY = bytes(range(1, 33))
@@ -181,6 +184,7 @@ def test_a_stranger_cannot_take_the_port_before_the_ground_station():
 
 
 
+@pytest.mark.e2e
 def test_signed_flight_end_to_end_and_a_readable_key_refused(tmp_path):
     key = tmp_path / "fc.key"
     key.write_bytes(KEY)

@@ -24,6 +24,8 @@ from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.trajectory import PaperTrajectory
 from ports import free_port
 
+pytestmark = pytest.mark.e2e
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WAIT_S = 20.0  # startup imports scipy: allow for a slow machine
 HOVER = math.sqrt(0.58 * 9.81 / 4 / 4.0)  # sim defaults: SIM_MASS 0.58 kg, SIM_T_MAX 4 N

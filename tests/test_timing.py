@@ -9,18 +9,23 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from flightctl.link import MavLink
-from flightctl.loop import FlightLoop, LoopOptions, Truncated
+from flightctl.loop import FlightLoop, LoopOptions
+from flightctl.missions import Truncated
 from flightctl.loop_stats import RollingPercentiles
 from flightctl.param_decls import default_params
 from flightctl.trajectory import PaperTrajectory
+from flightctl.vehicle_io import MavlinkVehicle
 from sim_bridge.param_decls import default_sim_params
-from sim_bridge.runner import run_flight
+from sim_bridge.harness.runner import run_flight
 from ports import free_port
+
+pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "params" / "paper.params"
@@ -51,7 +56,7 @@ def fly_in_process_loop(delay_s: float) -> dict:
     params.load(PAPER)
     try:
         with MavLink.udp_client("127.0.0.1", port, expected_sysid=1) as link:
-            loop = FlightLoop(link, params.as_dict(), Truncated(PaperTrajectory(), 1.0),
+            loop = FlightLoop(MavlinkVehicle(link, lockstep=True), params.as_dict(), Truncated(PaperTrajectory(), 1.0),
                               LoopOptions(lockstep=True, rate_hz=250.0, quiet=True, artificial_delay_s=delay_s))
             return loop.run()
     finally:
@@ -117,7 +122,8 @@ def test_the_loop_sleeps_until_the_spin_window_of_the_next_sample_and_polls_thro
     params.load(PAPER)
     values = params.as_dict()
     values["LOOP_SPIN_US"] = 300.0
-    loop = FlightLoop(None, values, PaperTrajectory(), LoopOptions(rate_hz=1000.0, quiet=True))
+    transport = SimpleNamespace(clock=time.monotonic, realtime=True, lockstep=False)
+    loop = FlightLoop(transport, values, PaperTrajectory(), LoopOptions(rate_hz=1000.0, quiet=True))
     assert loop._wait_plan(5.0, 0.05) == (0.05, 0.0)  # no sample yet: plain sleep
     loop._next_sample_due = 10.0
     timeout, spin = loop._wait_plan(9.999, 0.05)       # before the window: sleep until it opens

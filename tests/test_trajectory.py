@@ -12,6 +12,8 @@ from flightctl.trajectory import (TRAJECTORIES, EARTH_RADIUS_M, Hover, PaperTraj
                                   Reference, Step, Waypoints, load_qgc_plan, load_waypoint_csv,
                                   make_trajectory)
 
+pytestmark = pytest.mark.unit
+
 DERIVATIVE_CHAIN = ("position", "velocity", "acceleration", "jerk", "snap")
 
 

@@ -9,15 +9,19 @@ import numpy as np
 import pytest
 
 from flightctl.constants import GRAVITY_MPS2 as G
-from flightctl.control.quad import VARIANTS, Measurement, QuadController, trn_gains_from_params
+from flightctl.control.quad import QuadController, trn_gains_from_params
+from flightctl.control.types import Measurement
 from flightctl.control.translational import CommandFilter, TranslationalModel, horizontal_limit
 from flightctl.control.ndo import CompositeLearningNdo
 from flightctl.param_decls import default_params
 from flightctl.rotations import euler_to_quat
 from flightctl.trajectory import Hover, PaperTrajectory
 from sim_bridge.param_decls import default_sim_params
-from sim_bridge.runner import run_flight
-from sim_bridge.scenarios import apply_condition
+from sim_bridge.harness.runner import run_flight
+from sim_bridge.harness.scenarios import apply_condition
+from sim_bridge.harness.variants import VARIANTS
+
+pytestmark = pytest.mark.unit
 
 DT = 0.001
 TILT_MAX = 0.6
@@ -132,33 +136,49 @@ def test_freezes_while_a_rotor_saturates():
 
 
 def test_quad_controller_freezes_the_outer_loop_after_rotor_saturation():
-    ctrl = QuadController(declared(), Hover((0.0, 0.0, 8.0), 10.0))
+    traj = Hover((0.0, 0.0, 8.0), 10.0)
+    ctrl = QuadController(declared())
     level = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), euler_to_quat(0.0, 0.0, 0.0), (0.0,) * 3)
-    ctrl.step(level, 0.0, DT)
+    ctrl.step(level, traj.sample(0.0), DT)
     assert not ctrl.trans.status.frozen
     # a large attitude error saturates the rotors (k1 = 200); the next outer step is frozen
     tilted = Measurement((0.0, 0.0, 8.0), (0.0, 0.0, 0.0), euler_to_quat(0.3, 0.0, 0.0), (0.0,) * 3)
-    assert ctrl.step(tilted, 0.001, DT).saturated
+    assert ctrl.step(tilted, traj.sample(0.001), DT).saturated
+    assert ctrl.status().translational_updates == 1
     for k in range(ctrl._trn_divider):                            # up to the outer loop's next step
-        ctrl.step(tilted, 0.002 + k * DT, DT)
+        ctrl.step(tilted, traj.sample(0.002 + k * DT), DT)
+    assert ctrl.status().translational_updates == 2
     assert ctrl.trans.status.frozen and not ctrl.trans.status.saturated
+    assert ctrl.status().translational.frozen and not ctrl.status().translational.saturated
     assert ctrl.trans.eta == [0.0, 0.0] and ctrl.trans.error_integral == [0.0, 0.0]
 
 
 @pytest.mark.parametrize("loop_hz, trn_hz, divider", [(1000.0, 500.0, 2), (1000.0, 250.0, 4),
-                                                      (250.0, 500.0, 1), (1000.0, 1000.0, 1)])
+                                                      (250.0, 250.0, 1), (1000.0, 1000.0, 1)])
 def test_outer_loop_runs_on_a_divider_of_the_control_rate(loop_hz, trn_hz, divider):
     """TRN_RATE_HZ: the NN + DO steps every divider-th control step with dt = divider / rate and
     its command is held; the filter (and so the attitude reference) moves at every step."""
     dt = 1.0 / loop_hz
-    ctrl = QuadController(declared(LOOP_RATE_HZ=loop_hz, TRN_RATE_HZ=trn_hz), PaperTrajectory())
+    traj = PaperTrajectory()
+    ctrl = QuadController(declared(LOOP_RATE_HZ=loop_hz, TRN_RATE_HZ=trn_hz))
     calls = []
     step = ctrl.trans.step
     ctrl.trans.step = lambda *a, **kw: calls.append(a[5]) or step(*a, **kw)
     m = Measurement((0.72, 0.02, 8.0), (0.45, -0.6, 0.0), euler_to_quat(0.0, 0.03, 0.0), (0.0,) * 3)
-    thetas = [ctrl.step(m, k * dt, dt).attitude_reference.xi[2] for k in range(4 * divider)]
+    thetas = [ctrl.step(m, traj.sample(k * dt), dt).attitude_reference.xi[2] for k in range(4 * divider)]
     assert calls == [pytest.approx(divider * dt)] * 4
+    assert ctrl.status().translational_updates == 4
     assert len(set(thetas)) == len(thetas)
+
+
+@pytest.mark.parametrize("loop_hz, trn_hz", [(250.0, 500.0), (1000.0, 300.0), (1000.0, 400.0)])
+def test_a_translational_rate_that_does_not_divide_the_control_rate_is_refused(loop_hz, trn_hz):
+    with pytest.raises(ValueError):
+        QuadController(declared(LOOP_RATE_HZ=loop_hz, TRN_RATE_HZ=trn_hz))
+    ctrl = QuadController(declared())                             # nor taken in flight
+    with pytest.raises(ValueError):
+        ctrl.apply_params(declared(TRN_RATE_HZ=300.0))
+    assert ctrl._trn_divider == 4 and ctrl.params["TRN_RATE_HZ"] == 250.0
 
 
 # --- the command filter ---------------------------------------------------------------------------
@@ -236,27 +256,30 @@ def test_variants_and_declared_defaults():
 
 
 def test_paper_architecture_never_steps_the_translational_loop():
-    ctrl = QuadController(declared(TRN_EN=0), PaperTrajectory())
+    traj = PaperTrajectory()
+    ctrl = QuadController(declared(TRN_EN=0))
     m = Measurement((0.8, 0.1, 8.0), (0.4, -0.5, 0.0), euler_to_quat(0.02, -0.03, 0.0), (0.0,) * 3)
     for k in range(20):
-        ctrl.step(m, k * DT, DT)
+        ctrl.step(m, traj.sample(k * DT), DT)
     assert not ctrl.command_filter.started and not any(ctrl.trans.error_integral)
+    st = ctrl.status()
+    assert st.translational is None and st.translational_updates == 0 and st.inner is not None
 
 
 def test_mode_change_in_flight_resets_the_outer_loop():
     traj = Hover((0.0, 0.0, 8.0), 10.0)
-    ctrl = QuadController(declared(), traj)
+    ctrl = QuadController(declared())
     m = Measurement((0.05, -0.02, 8.0), (0.0, 0.0, 0.0), euler_to_quat(0.0, 0.0, 0.0), (0.0,) * 3)
     for k in range(200):
-        ctrl.step(m, k * DT, DT)
+        ctrl.step(m, traj.sample(k * DT), DT)
     assert any(ctrl.trans.error_integral) and ctrl.command_filter.started
     ctrl.apply_params(declared(TRN_EN=0))
     assert not ctrl.translational and not ctrl.command_filter.started
     assert ctrl.trans.error_integral == [0.0, 0.0] and not np.any(ctrl.trans.weights)
-    out = ctrl.step(m, 0.2, DT)                                   # the guidance PD now
+    out = ctrl.step(m, traj.sample(0.2), DT)                      # the guidance PD now
     assert out.attitude_reference.acceleration[0] == pytest.approx(-4.0 * 0.05)
     ctrl.apply_params(declared())
-    out = ctrl.step(m, 0.201, DT)                                 # back: the filter starts on the
+    out = ctrl.step(m, traj.sample(0.201), DT)                    # back: the filter starts on the
     assert out.attitude_reference.acceleration[:2] == pytest.approx((-0.2, 0.08))  # last command
 
 
@@ -268,11 +291,13 @@ def strong_wind(variant, seconds=20.0):
     return run_flight(ctrl, sim, PaperTrajectory(), duration=seconds, record=True)
 
 
+@pytest.mark.closed_loop
 def test_strong_wind_flight_beats_the_same_loop_without_learning():
-    """DESIGN.md 3 strong_wind (5 m/s steady + 5 m/s gust at 15 s) for 20 s: measured 0.0057 m
-    for trans, 0.018 m for trans_pid, gust peak 0.018 m, with the defaults softened for measured
-    sensors (issue 9: filter 15 rad/s, k1 5.5, k4 4, Gamma 3; issue 7's stiffer tuning: 0.0026
-    and 0.013 m; the paper's architecture: 0.46 m over 50 s)."""
+    """DESIGN.md 3 strong_wind (5 m/s steady + 5 m/s gust at 15 s) for 20 s, flown through the
+    flight loop (sim_bridge.harness.runner): measured 0.0057 m for trans, 0.018 m for trans_pid,
+    gust peak 0.018 m (at the declared TRN_RATE_HZ 250 Hz; 0.00566 and 0.0180 m at 500 Hz), with
+    the defaults softened for measured sensors (issue 9: filter 15 rad/s, k1 5.5, k4 4, Gamma 3;
+    issue 7's stiffer tuning: 0.0026 and 0.013 m; the paper's architecture: 0.46 m over 50 s)."""
     trans, pid = strong_wind("trans"), strong_wind("trans_pid")
     for result in (trans, pid):
         assert not result.diverged and result.steps == 20000

@@ -8,6 +8,8 @@ from scipy import integrate, signal
 from sim_bridge.wind import (WIND_MODELS, ConstantWind, DiscreteGusts, DrydenTurbulence, NoWind,
                              PaperShear, SumWind, dryden_parameters, dryden_psd, make_wind)
 
+pytestmark = pytest.mark.physics
+
 P0 = (1.0, -2.0, 8.0)
 GUST_DIR = (2.0 / 3.0, 2.0 / 3.0, 1.0 / 3.0)  # (1, 1, 0.5) / 1.5
 SIN_27 = 0.45399049973954675                   # sin(0.15 pi)

@@ -2,7 +2,7 @@
 """Loop-timing benchmark: prints one table (and writes it as JSON with --json PATH).
 
 Figures, measured with params/paper.params (flightctl) and params/sim_paper.params (sim_bridge):
-  controller_step_us         estimator + controller + guidance per step, in process, on the paper's flight
+  controller_step_us         controller + guidance per step (the setpoint handed in), in process, on the paper's flight
   controller_step_trn_us     the same with the translational NN + DO loop on (TRN_EN = 1, issue 7's
                              extra cost) and the declared defaults (what flightctl flies by default)
   plant_step_us              one RK4 physics step with the disturbance model
@@ -32,14 +32,14 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MAVLINK20", "1")
 
-from flightctl.control.quad import Measurement, QuadController  # noqa: E402
+from flightctl.control.quad import QuadController  # noqa: E402
+from flightctl.control.types import Measurement  # noqa: E402
 from flightctl.param_decls import default_params  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from sim_bridge.param_decls import default_sim_params  # noqa: E402
-from sim_bridge.runner import run_flight  # noqa: E402
+from sim_bridge.harness.runner import run_flight  # noqa: E402
 from sim_bridge.simulation import Simulation, trim_on_reference  # noqa: E402
 
 PAPER = ROOT / "params" / "paper.params"
@@ -66,14 +66,16 @@ def bench_steps(ctrl, sim_params, seconds: float = 10.0):
     """Time controller.step and one physics step separately along the paper's flight."""
     trajectory = PaperTrajectory()
     sim = Simulation(sim_params, trim_on_reference(trajectory.sample(0.0)))
-    controller = QuadController(ctrl, trajectory)
+    ctrl = {**ctrl, "LOOP_RATE_HZ": 1.0 / sim.dt}  # the rate it is stepped at
+    controller = QuadController(ctrl)
     dt = sim.dt
     clock = time.perf_counter_ns
     ctrl_ns, plant_ns = [], []
     for k in range(int(seconds / dt)):
         m = Measurement(*sim.measure())
+        reference = trajectory.sample(k * dt)  # handed in (before issue 13 the step sampled it itself)
         t0 = clock()
-        out = controller.step(m, k * dt, dt)
+        out = controller.step(m, reference, dt)
         t1 = clock()
         sim.step(out.rotor_commands)
         t2 = clock()
@@ -190,7 +192,7 @@ def main(argv=None) -> int:
         results["roundtrip_us"] = sim.get("roundtrip_us")
         results["missed_deadline_fraction"] = sim["missed_deadlines"] / max(sim["steps"], 1)
         results["realtime_rmse_position"] = fc["rmse_position"]
-        log(f"the same with both sides sleeping until data arrives (LOOP_SPIN_US = SIM_SPIN_US = 0)")
+        log("the same with both sides sleeping until data arrives (LOOP_SPIN_US = SIM_SPIN_US = 0)")
         ctrl_file, sim_file = without_spin(Path(tmp))
         fc, sim, wall = fly(["--duration", f"{args.realtime_seconds:g}"], Path(tmp), ctrl_file=ctrl_file,
                             sim_file=sim_file)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The campaign acceptance measurements: 1 vs 2 workers, an existing Dask cluster, kill and resume.
 
-Runs ``python -m sim_bridge.campaign SPEC`` (the envelope example by default) as a user would,
+Runs ``python -m sim_bridge.harness.campaign SPEC`` (the envelope example by default) as a user would,
 each run into its own directory under ``--root``, and prints what it measured:
 
 - **scaling** (always): the campaign on a LocalCluster of ``--workers-list`` workers (default 1
@@ -46,7 +46,7 @@ TABLES = ("flights.csv", "summary.csv")
 
 
 def campaign_cmd(args, out: Path, *extra: str) -> list[str]:
-    cmd = [sys.executable, "-m", "sim_bridge.campaign", str(args.spec), "--out", str(out), *extra]
+    cmd = [sys.executable, "-m", "sim_bridge.harness.campaign", str(args.spec), "--out", str(out), *extra]
     if args.samples:
         cmd += ["--samples", str(args.samples)]
     if not args.figures:

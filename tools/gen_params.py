@@ -13,7 +13,6 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 from flightctl.param_decls import default_params  # noqa: E402
 from flightctl.params import markdown_table  # noqa: E402

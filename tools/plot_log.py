@@ -15,9 +15,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-from flightctl import plots  # noqa: E402
+from sim_bridge.harness import plots  # noqa: E402
 
 CHANNELS = ("z", "phi", "theta", "psi")
 

@@ -34,13 +34,12 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 from flightctl.param_decls import default_params  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from sim_bridge.param_decls import default_sim_params  # noqa: E402
-from sim_bridge.runner import run_flight  # noqa: E402
-from sim_bridge.scenarios import SENSOR_CONDITIONS, apply_sensor_condition  # noqa: E402
+from sim_bridge.harness.runner import run_flight  # noqa: E402
+from sim_bridge.harness.scenarios import SENSOR_CONDITIONS, apply_sensor_condition  # noqa: E402
 from sim_bridge.sensors import PRESETS  # noqa: E402
 
 VARIANTS = ("paper", "default", "default_nolearn", "px4_pid")
@@ -172,7 +171,7 @@ def print_report(report: dict, wall_s: float, seeds: int, duration: float) -> No
 
 
 def write_figures(out: Path, traces: dict, variants, conditions) -> None:
-    from flightctl.plots import _pyplot
+    from sim_bridge.harness.plots import _pyplot
     plt = _pyplot()
     out.mkdir(parents=True, exist_ok=True)
     for c in conditions:

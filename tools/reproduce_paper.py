@@ -6,7 +6,7 @@ wind + noise (averaged over seeds), and the ablation variants over ideal, wind, 
 mismatch, strong_wind and harder_wind (DESIGN.md section 3).  Prints tables, optionally writes
 JSON and PNG figures.  Runs are independent and seeded, spread over worker processes.
 
-Variants are parameter overrides (flightctl.control.quad.VARIANTS) on top of --params, which is
+Variants are parameter overrides (sim_bridge.harness.variants.VARIANTS) on top of --params, which is
 params/paper.params by default, i.e. the paper's architecture (TRN_EN = 0: horizontal PD
 guidance):
   full, nn_off, do_off, k3_off, pid, pd   the paper's architecture, inner-loop parts switched off
@@ -30,16 +30,15 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-from flightctl import plots  # noqa: E402
-from flightctl.control.quad import VARIANTS  # noqa: E402
+from sim_bridge.harness import plots  # noqa: E402
+from sim_bridge.harness.variants import VARIANTS  # noqa: E402
 from flightctl.param_decls import default_params  # noqa: E402
 from flightctl.params import ParamError  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from sim_bridge.param_decls import default_sim_params  # noqa: E402
-from sim_bridge.runner import run_flight  # noqa: E402
-from sim_bridge.scenarios import CONDITIONS, PAPER_TABLE3, apply_condition, is_noisy  # noqa: E402
+from sim_bridge.harness.runner import run_flight  # noqa: E402
+from sim_bridge.harness.scenarios import CONDITIONS, PAPER_TABLE3, apply_condition, is_noisy  # noqa: E402
 
 MAIN_CONDITIONS = ("ideal", "wind", "wind_noise")
 ABLATION_CONDITIONS = ("ideal", "wind", "wind_noise", "mismatch", "strong_wind", "harder_wind")

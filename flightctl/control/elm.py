@@ -6,6 +6,7 @@ inputs normalised by a per-input scale so that each lies roughly in [-1, 1].
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import expit
 
 
 class ExtremeLearningMachine:
@@ -23,17 +24,14 @@ class ExtremeLearningMachine:
         weights = rng.uniform(-1.0, 1.0, size=(n_hidden, n_inputs))
         self.bias = rng.uniform(-1.0, 1.0, size=n_hidden)
         self.input_weights = weights
-        # sigmoid(a) = (1 + tanh(a / 2)) / 2 (no overflow for any a); fold the normalisation, the
-        # 1/2 and the bias into one matrix once: a / 2 = [U / (2 s), b / 2] [x; 1]
-        self._half_weights = np.hstack([weights / (2.0 * scale), self.bias[:, None] / 2.0])
+        # fold the normalisation and the bias into one matrix once: a = [U / s, b] [x; 1]
+        self._augmented_weights = np.hstack([weights / scale, self.bias[:, None]])
         self._augmented = np.ones(n_inputs + 1)
 
     def features(self, inputs) -> np.ndarray:
-        """mu(x) in (0, 1)^h for an input vector of length m."""
+        """mu(x) in (0, 1)^h for an input vector of length m: one product and one logistic
+        (scipy's expit, no overflow for any a), in place."""
         x = self._augmented
         x[:-1] = inputs                      # [x; 1], the buffer's last entry stays 1
-        z = self._half_weights.dot(x)
-        np.tanh(z, z)
-        z += 1.0
-        z *= 0.5
-        return z
+        z = self._augmented_weights.dot(x)
+        return expit(z, out=z)

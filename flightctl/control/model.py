@@ -19,7 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.geometry import allocation_matrix, rotor_geometry
+from flightctl.geometry import FRAMES, allocation_matrix, rotor_command, rotor_geometry
+
+from .types import AttitudeReference, ControlOutput, Reference
 
 
 @dataclass(frozen=True)
@@ -96,3 +98,24 @@ class AttitudeAltitudeModel:
     def network_inputs(self, xi, u_prev) -> list[float]:
         """ELM inputs (DESIGN.md 3): xi and the previous step's u, which breaks the loop u -> mu -> u."""
         return [xi[0], xi[1], xi[2], xi[3], u_prev[0], u_prev[1], u_prev[2], u_prev[3]]
+
+
+def nominal_vehicle_from_params(params) -> NominalVehicle:
+    return NominalVehicle(
+        mass=float(params["VEH_MASS"]),
+        inertia=(float(params["VEH_IXX"]), float(params["VEH_IYY"]), float(params["VEH_IZZ"])),
+        arm_length=float(params["VEH_ARM"]), yaw_moment_coeff=float(params["VEH_KM"]),
+        thrust_max=float(params["MOT_T_MAX"]), frame=FRAMES[int(params["MOT_FRAME"])])
+
+
+def hold_output(last: ControlOutput | None, reference: Reference, model, thrust_per_mass: float) -> ControlOutput:
+    """What a controller answers to a rejected sample: its last output again with this step's
+    reference, or before any output the model's trim thrusts at a level attitude."""
+    if last is None:
+        thrusts = list(model.trim_input())
+        commands = [rotor_command(tt, model.thrust_max) for tt in thrusts]
+        att = AttitudeReference((reference.position[2], 0.0, 0.0, reference.yaw), (0.0,) * 4,
+                                (0.0,) * 4, (0.0, 0.0, 0.0), thrust_per_mass, False)
+        return ControlOutput(thrusts, commands, reference, att, att.xi, (0.0,) * 4, False)
+    return ControlOutput(list(last.thrusts), list(last.rotor_commands), reference,
+                         last.attitude_reference, last.xi, last.xi_dot, last.saturated)

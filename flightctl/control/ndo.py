@@ -125,6 +125,7 @@ class CompositeLearningNdo:
         self.eta = [0.0] * n
         self.u_prev = list(u_prev) if u_prev is not None else list(self.model.trim_input())
         self._initialised = xi is not None
+        self._finite = True
 
     def step(self, xi, xi_dot, xi_des, xi_dot_des, xi_ddot_des, dt: float,
              freeze: bool = False) -> list[float]:
@@ -190,6 +191,7 @@ class CompositeLearningNdo:
         self.xi_hat, self.xi_hat_dot, self.observer_error_integral = xi_hat, xi_hat_dot, e_d_int
         self.eta = eta_new
 
+        norm = 0.0
         if not frozen:  # adaptation and the tracking integral hold while the rotors saturate
             self.error_integral = [i + dt * x for i, x in zip(self.error_integral, e)]
             if g.use_nn:
@@ -205,6 +207,11 @@ class CompositeLearningNdo:
                 if norm > g.weight_norm_max:
                     w *= g.weight_norm_max / norm
         self.u_prev = u
+        # every state finite (state_is_finite), from sums at hand: v (eq 25) holds this step's
+        # Delta_hat = W^T mu (mu > 0: finite exactly when W is) and D_hat (eta, the observer);
+        # then the states as updated, and the weights' norm when they were updated
+        self._finite = math.isfinite(sum(v) + sum(xi_hat) + sum(xi_hat_dot) + sum(e_d_int) + sum(self.eta)
+                                     + sum(self.error_integral) + norm)
 
         st = self.status
         st.error, st.filtered_error = e, s
@@ -218,8 +225,8 @@ class CompositeLearningNdo:
         return math.sqrt(float(flat.dot(flat)))
 
     def state_is_finite(self) -> bool:
-        """Every state a finite number (a NaN or an inf anywhere makes the sum non-finite)."""
-        flat = self._weights_flat
-        total = (sum(self.xi_hat) + sum(self.xi_hat_dot) + sum(self.eta) + sum(self.error_integral)
-                 + sum(self.observer_error_integral) + float(flat.dot(flat)))
-        return math.isfinite(total)
+        """Every state a finite number, as the last step found them (a NaN or an inf anywhere
+        makes a sum non-finite; computed in :meth:`step` from what it sums anyway, so the check
+        costs nothing per step).  A state changed from outside between steps shows in the next
+        step's eq 25 (every state reaches it), which then reports it."""
+        return self._finite

@@ -58,8 +58,9 @@ land detector (integrators run until touchdown), the acro/manual paths, the atti
 model (MC_REF_FF = 0 is its default), the yaw-torque low-pass MC_YAW_TQ_CUTOFF, airmode and the
 sequential desaturation of PX4's allocator (plain clipping, as the NDO controller).
 
-Pure: ``step(measurement, t, dt)`` in, rotor commands out; no I/O, no clock.  Plain floats (no
-numpy in the step) to stay fast.
+Pure: ``step(measurement, reference, dt, freeze)`` in (the controller contract of
+flightctl.control.types), rotor commands out; no I/O, no clock.  Plain floats (no numpy in the
+step) to stay fast.
 """
 from __future__ import annotations
 
@@ -67,11 +68,12 @@ import math
 from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
+from flightctl.geometry import rotor_command
 from flightctl.rotations import body_rates_to_euler_rates, quat_to_euler
 
-from .guidance import AttitudeReference
-from .model import AttitudeAltitudeModel
-from .quad import ControlOutput, Measurement, measurement_is_valid, nominal_vehicle_from_params
+from .model import AttitudeAltitudeModel, hold_output, nominal_vehicle_from_params
+from .types import (DEFAULT_Q_TOL, AttitudeReference, ControlOutput, ControllerStatus, Measurement,
+                    Reference, measurement_is_valid)
 
 _DEG = math.pi / 180.0
 _I_FACTOR_RATE = 400.0 * _DEG  # RateControl: the rate error at which the I gain fades to 0
@@ -178,10 +180,11 @@ def _lowpass_alpha(cutoff_hz: float, dt: float) -> float:
 
 class Px4CascadedPid:
     """PX4's cascade (position P, velocity PID, thrust/attitude setpoint, attitude P, rate PID)
-    with the NDO controller's interface: ``step``, ``reset``, ``apply_params``,
-    ``rejected_measurements``."""
+    under the controller contract of flightctl.control.types."""
 
-    def __init__(self, params: dict, trajectory, gains: str | Px4PidGains = "px4"):
+    kind = "px4_pid"
+
+    def __init__(self, params: dict, gains: str | Px4PidGains = "px4"):
         if isinstance(gains, Px4PidGains):
             self.gains = gains
         elif gains in PRESETS:
@@ -189,7 +192,6 @@ class Px4CascadedPid:
         else:
             raise ValueError(f"gains must be one of {', '.join(PRESETS)} or a Px4PidGains, "
                              f"not {gains!r}")
-        self.trajectory = trajectory
         self.rejected_measurements = 0
         self.apply_params(params)
         self.reset()
@@ -199,6 +201,7 @@ class Px4CascadedPid:
         """The nominal vehicle (VEH_, MOT_) from the parameters; the gains are this module's."""
         self.params = dict(params)
         vehicle = nominal_vehicle_from_params(self.params)
+        self._q_tol = float(self.params.get("FS_Q_TOL", DEFAULT_Q_TOL))
         self.vehicle = vehicle
         self.model = AttitudeAltitudeModel(vehicle)
         self.mass = vehicle.mass
@@ -231,6 +234,15 @@ class Px4CascadedPid:
         self.torque_normalised = (0.0, 0.0, 0.0)
         self.rate_setpoint = (0.0, 0.0, 0.0)
 
+    def status(self) -> ControllerStatus:
+        """No learning loops: only the rejected-sample count (the integrals are this object's)."""
+        return ControllerStatus(self.kind, rejected_measurements=self.rejected_measurements)
+
+    def state_is_finite(self) -> bool:
+        """The integrators and the derivative filters finite."""
+        return math.isfinite(sum(self.velocity_integral) + sum(self.rate_integral) + sum(self._vel_dot)
+                             + sum(self._rate_dot))
+
     def _continuous_yaw(self, psi: float) -> float:
         if self._yaw is not None:
             psi = self._yaw + math.remainder(psi - self._yaw, 2.0 * math.pi)
@@ -238,9 +250,11 @@ class Px4CascadedPid:
         return psi
 
     # --- the step --------------------------------------------------------------------------
-    def step(self, measurement: Measurement, t: float, dt: float) -> ControlOutput:
-        reference = self.trajectory.sample(t)
-        if not measurement_is_valid(measurement):
+    def step(self, measurement: Measurement, reference: Reference, dt: float,
+             freeze: bool = False) -> ControlOutput:
+        """One step toward ``reference``; ``freeze`` stops both integrators for this step (the
+        flight loop sets it on the ground, as PX4 stops them while landed)."""
+        if not measurement_is_valid(measurement, self._q_tol):
             return self._hold(reference)
         g = self.gains
         m = self.mass
@@ -318,7 +332,7 @@ class Px4CascadedPid:
             arw = 2.0 / g.xy_vel_p
             ex -= arw * (ax - prod_x)
             ey -= arw * (ay - prod_y)
-        if dt > 0.0:
+        if dt > 0.0 and not freeze:
             vi[0] += g.xy_vel_i * ex * dt
             vi[1] += g.xy_vel_i * ey * dt
             zi = vi[2] + g.z_vel_i * ez * dt
@@ -392,7 +406,7 @@ class Px4CascadedPid:
         for i in range(3):
             u = g.rate_p[i] * errors[i] + ri[i] - g.rate_d[i] * wd[i] + g.rate_ff[i] * setpoints[i]
             torque[i] = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
-        if dt > 0.0:
+        if dt > 0.0 and not freeze:
             lims = g.rate_int_lim
             for i in range(3):
                 e = errors[i]
@@ -425,7 +439,7 @@ class Px4CascadedPid:
         att = AttitudeReference((rp[2], phi_d, theta_d, psi_d), zero4, zero4, (ax, ay, az),
                                 thrust / m, tilt_clamped)
         t_max = self.thrust_max
-        commands = [math.sqrt(tt / t_max) for tt in thrusts]  # T = T_max u^2 (DESIGN.md 4)
+        commands = [rotor_command(tt, t_max) for tt in thrusts]
         out = ControlOutput(thrusts, commands, reference, att, xi, xi_dot, self._clipped)
         self._last_output = out
         return out
@@ -463,18 +477,10 @@ class Px4CascadedPid:
             sat_neg[0] = sat_neg[1] = sat_neg[2] = False
         return thrusts
 
-    def _hold(self, reference) -> ControlOutput:
+    def _hold(self, reference: Reference) -> ControlOutput:
         """A rejected sample: repeat the last command (trim before the first), change nothing."""
         self.rejected_measurements += 1
-        last = self._last_output
-        if last is None:
-            thrusts = list(self.model.trim_input())
-            commands = [math.sqrt(tt / self.thrust_max) for tt in thrusts]
-            att = AttitudeReference((reference.position[2], 0.0, 0.0, reference.yaw), (0.0,) * 4,
-                                    (0.0,) * 4, (0.0, 0.0, 0.0), GRAVITY_MPS2, False)
-            return ControlOutput(thrusts, commands, reference, att, att.xi, (0.0,) * 4, False)
-        return ControlOutput(list(last.thrusts), list(last.rotor_commands), reference,
-                             last.attitude_reference, last.xi, last.xi_dot, last.saturated)
+        return hold_output(self._last_output, reference, self.model, GRAVITY_MPS2)
 
 
 def _qmul(aw, ax, ay, az, bw, bx, by, bz):

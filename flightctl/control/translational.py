@@ -163,7 +163,7 @@ class CommandFilter:
         return out
 
     def is_finite(self) -> bool:
-        return all(math.isfinite(v) for v in (self.ax, self.ay, self.jx, self.jy))
+        return math.isfinite(self.ax + self.ay + self.jx + self.jy)  # a NaN or an inf makes the sum so
 
 
 def _within(ax: float, ay: float, limit: float) -> tuple[float, float]:

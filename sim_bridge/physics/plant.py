@@ -9,6 +9,7 @@ import math
 from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
+from flightctl.geometry import rotor_command
 from flightctl.rotations import Vec3, euler_rates_to_body_rates, euler_to_quat, mat_t_vec, \
     quat_to_euler, quat_to_matrix
 
@@ -46,7 +47,7 @@ class Plant:
         self.aero_on = aero_on
         self.state = list(state) if state is not None else trim_state((0.0, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3)
         self.time = 0.0
-        hover = math.sqrt(vehicle.mass * GRAVITY_MPS2 / 4.0 / vehicle.thrust_max)
+        hover = rotor_command(vehicle.mass * GRAVITY_MPS2 / 4.0, vehicle.thrust_max)
         self.rotor_speed = [hover] * 4  # normalised rotor speeds after the motor lag
         self._lag_dt = self._lag_gain = None  # the lag's gain 1 - exp(-dt / tau), for the last dt
         self.on_ground = self.state[2] <= 0.0
@@ -56,6 +57,7 @@ class Plant:
 
     # --- inputs -> thrusts -----------------------------------------------------------------
     def thrusts(self) -> tuple[float, float, float, float]:
+        """T_i = T_max u_i^2 of the lagged rotor speeds (flightctl.geometry.rotor_thrust, unrolled)."""
         t_max = self.vehicle.thrust_max
         u0, u1, u2, u3 = self.rotor_speed
         return (t_max * u0 * u0, t_max * u1 * u1, t_max * u2 * u2, t_max * u3 * u3)

@@ -1,8 +1,8 @@
 """Monte Carlo campaigns: over which envelope of winds, gusts, model errors and seeds does a gain set
 hold, and how does it compare with the baseline?  Flies thousands of in-process flights on Dask.
 
-``python -m sim_bridge.campaign SPEC.toml`` (or ``flightctl campaign SPEC.toml``) reads the spec
-(sim_bridge/campaign_spec.py documents it; campaigns/ has two examples), checks it completely,
+``python -m sim_bridge.harness.campaign SPEC.toml`` (or ``flightctl campaign SPEC.toml``) reads the spec
+(sim_bridge/harness/campaign_spec.py documents it; campaigns/ has two examples), checks it completely,
 then flies every variant on every disturbance sample on a dask.distributed LocalCluster (one
 single-threaded worker process per core, closed at the end) or, with ``--scheduler``, on an
 existing Dask cluster.  Each result is appended to ``OUT/results.jsonl`` as it arrives; running

@@ -5,7 +5,7 @@ to the controller's nominal model.  Used by the reproduction, the tests and the 
 """
 from __future__ import annotations
 
-from .param_decls import WIND_CODES
+from ..param_decls import WIND_CODES
 
 # name -> (sim parameter changes, controller nominal-model factors, noisy)
 CONDITIONS = {
@@ -53,7 +53,7 @@ def apply_sensor_condition(name: str, controller_params: dict, sim_params: dict,
     """(controller_params, sim_params) for sensor condition ``name``: its wind condition, the
     SIM_EP_* / SIM_GYR_* / SIM_SNS_DELAY values of its sensor preset, ``SIM_SEED = seed``, and
     ``delay_s`` (s) in place of the preset's delay when given."""
-    from .param_decls import sensor_preset_params
+    from ..param_decls import sensor_preset_params
     if name not in SENSOR_CONDITIONS:
         raise ValueError(f"unknown sensor condition {name!r}; allowed: {', '.join(SENSOR_CONDITIONS)}")
     preset, wind = SENSOR_CONDITIONS[name]

@@ -34,7 +34,7 @@ RESULTS_FORMAT = 1
 TRACE_POINTS = 1500  # worst-flight traces are decimated to about this many samples
 PACKAGES = ("flightctl", "sim_bridge")
 # driver-side modules that only shape the tables and figures from stored results
-REPORT_ONLY = ("sim_bridge/campaign.py", "sim_bridge/campaign_report.py")
+REPORT_ONLY = ("sim_bridge/harness/campaign.py", "sim_bridge/harness/campaign_report.py")
 
 
 # --- one flight (runs on a worker) --------------------------------------------------------------
@@ -224,7 +224,10 @@ def cores() -> int:
 def dask_client(scheduler: str | None, workers: int | None, log=print):
     """A Client on ``scheduler`` (an existing cluster, left running), or on a LocalCluster of
     ``workers`` single-threaded worker processes (default one per core) that is closed on exit."""
-    from distributed import Client, LocalCluster
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise RuntimeError("campaigns need dask.distributed: pip install -e '.[campaign]'") from None
 
     if scheduler:
         client = Client(scheduler, timeout="20s")

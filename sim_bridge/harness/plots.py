@@ -1,5 +1,5 @@
 """Paper-style figures (Fig. 1-7) from a flight record: a dict of arrays keyed like
-``sim_bridge.runner`` records them (t, position, position_ref, thrusts, xi, xi_hat, ...).
+``sim_bridge.harness.runner`` records them (t, position, position_ref, thrusts, xi, xi_hat, ...).
 
 Used by tools/reproduce_paper.py and tools/plot_log.py.  matplotlib is imported lazily with the
 non-interactive Agg backend, so nothing here needs a screen.
@@ -11,8 +11,15 @@ from pathlib import Path
 XI_LABELS = ("z [m]", "phi [rad]", "theta [rad]", "psi [rad]")
 
 
+class MissingExtraError(RuntimeError):
+    """An optional dependency is not installed; the message says how to install it."""
+
+
 def _pyplot():
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise MissingExtraError("figures need matplotlib: pip install -e '.[figures]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt

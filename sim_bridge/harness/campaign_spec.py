@@ -37,9 +37,9 @@ from flightctl.param_decls import default_params
 from flightctl.params import ParamError
 from flightctl.trajectory import make_trajectory
 
-from .param_decls import WIND_CODES, default_sim_params
-from .runner import control_divider
-from .wind import W20_KNOTS, WIND_MODELS, make_wind
+from ..param_decls import WIND_CODES, default_sim_params
+from ..simulation import control_divider
+from ..wind import W20_KNOTS, WIND_MODELS, make_wind
 
 SIM_SEED_MODULUS = 1_000_001  # SIM_SEED is declared 0 .. 1000000
 METRICS = ("rmse_position", "rmse_xi", "max_error", "saturation_fraction", "diverged",
@@ -298,11 +298,11 @@ def _param_input_decl(param) -> InputDecl:
 @dataclass(frozen=True)
 class Variant:
     name: str
-    base: str                     # name in flightctl.control.quad.VARIANTS, or px4_pid:PRESET
+    base: str                     # name in sim_bridge.harness.variants.VARIANTS, or px4_pid:PRESET
     params_path: Path
     overrides: dict               # explicit parameter values (``set``)
     ctrl: dict                    # the full controller parameters this variant flies
-    controller: str = "ndo"       # sim_bridge.runner's controller choice
+    controller: str = "ndo"       # sim_bridge.harness.runner's controller choice
     px4_gains: str = "tuned"      # its gain preset (controller = "px4_pid")
 
 
@@ -453,7 +453,7 @@ def _load_params(where: str, base_dir: Path, value, param_set, files: dict) -> t
 
 def _parse(path: Path, raw: dict) -> CampaignSpec:
     from flightctl.control.px4_pid import PRESETS as PX4_PRESETS
-    from flightctl.control.quad import VARIANTS  # read at run time: other variants come and go
+    from .variants import VARIANTS  # read at run time: other variants come and go
 
     from .runner import CONTROLLERS
 

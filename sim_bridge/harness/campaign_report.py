@@ -196,7 +196,7 @@ def write_best_params(spec: CampaignSpec, ranked: list[dict], controllers: dict,
 def _label(name: str) -> str:
     """An input's name with its unit, for axes."""
     from .campaign_spec import INPUTS
-    from .param_decls import default_sim_params
+    from ..param_decls import default_sim_params
 
     sim = default_sim_params()
     unit = INPUTS[name].unit if name in INPUTS else (sim.decl(name).unit if name in sim else "-")
