@@ -1,6 +1,6 @@
 """The one place where the paper's frames meet MAVLink's, and SI units meet MAVLink's message units.
 
-Frames (DESIGN.md section 2).  The paper's model is written in an inertial **North-West-Up** frame
+Frames (docs/frames.md).  The paper's model is written in an inertial **North-West-Up** frame
 with a **Front-Left-Up** body frame; MAVLink uses **North-East-Down** and **Front-Right-Down**.  Both
 pairs differ by the same rotation C = Rx(pi) = diag(1, -1, -1), which is its own inverse, so every
 conversion below is the same formula in both directions:

@@ -1,4 +1,4 @@
-"""flightctl's ground-station port (DESIGN.md section 4): the autopilot as a ground station sees it.
+"""flightctl's ground-station port (docs/mavlink.md): the autopilot as a ground station sees it.
 
 ``GroundStation(link, params)`` answers the ground station that sends to ``link`` (a
 ``MavLink.udp_server``) from a system id the allow list admits (GCS_SYSID_ALLOW; by default any

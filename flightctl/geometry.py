@@ -1,4 +1,4 @@
-"""Rotor order and placement: the wire convention both programs share (DESIGN.md section 2).
+"""Rotor order and placement: the wire convention both programs share (docs/frames.md).
 
 This is a convention, not a model of the true plant: the controller allocates with its own nominal
 arm length and yaw coefficient, the simulator places its rotors with the true ones.

@@ -1,4 +1,4 @@
-"""Numerical guards at the controller's boundaries (STYLE.md item 9).  Pure: no I/O, no clock.
+"""Numerical guards at the controller's boundaries (guard numbers at every boundary).  Pure: no I/O, no clock.
 
 In: :class:`SampleGuard` rejects a state sample before it reaches the estimator when it is not
 finite, its attitude quaternion is not unit within FS_Q_TOL (accepted ones are normalised), a

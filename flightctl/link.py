@@ -1,6 +1,6 @@
 """The MAVLink link both programs use: one socket, one peer, pymavlink for framing, CRC and signing.
 
-Why not ``mavutil.mavlink_connection('udpin:...')`` (DESIGN.md section 4): it writes to every peer
+Why not ``mavutil.mavlink_connection('udpin:...')`` (docs/mavlink.md): it writes to every peer
 that ever sent to it, and it keeps its parse buffer across datagrams, so a truncated datagram
 swallows the start of the next valid frame (which stalls a lockstep exchange).  Here the link owns
 its socket, feeds each UDP datagram to a pymavlink ``MAVLink`` parser on its own (the parser's

@@ -485,6 +485,11 @@ class FlightLoop:
             if self.log is not None:  # in effect from the next sample after this one
                 self.log.note(f"t={self._t():.6f} set by the ground station: {changes}")
 
+    def _controller_summary(self) -> dict:
+        status = self.controller.status()
+        return {"kind": status.kind, "translational_updates": status.translational_updates,
+                "rejected_measurements": status.rejected_measurements}
+
     def summary(self) -> dict:
         steps = max(self.stats.steps, 1)
         counters = self.transport.counters()
@@ -511,6 +516,7 @@ class FlightLoop:
             "stale_samples": counters.get("stale_samples", 0),
             "resent_answers": counters.get("resent_answers", 0),
             "rejected_samples": rejected,
+            "controller": None if self.controller is None else self._controller_summary(),
             "numeric_resets": self.numeric_resets,
             "commands_clamped": self.commands_clamped,
             "failsafe": {"commands": self.failsafe_commands, "reaction_s": self.failsafe_reaction_s},

@@ -1,7 +1,7 @@
 """MAVLink messages <-> the controller's quantities.  Every frame change goes through
 :mod:`flightctl.frames`; nothing here flips a sign itself.
 
-Inbound (DESIGN.md section 4): ODOMETRY is preferred (floats, microsecond stamp); from a simulator
+Inbound (docs/mavlink.md): ODOMETRY is preferred (floats, microsecond stamp); from a simulator
 that sends only HIL_SENSOR and HIL_STATE_QUATERNION, attitude, position and velocity come from
 HIL_STATE_QUATERNION and body rates from HIL_SENSOR's gyro, with HIL_SENSOR's time_usec as clock.
 """

@@ -1,4 +1,4 @@
-"""The flight-mode state machine: the one place that decides mode transitions (STYLE.md item 8).
+"""The flight-mode state machine: the one place that decides mode transitions (explicit modes, a defined action for each input's loss).
 
 Modes (``Mode``; ``code`` is HEARTBEAT.custom_mode):
 

@@ -1,4 +1,4 @@
-"""Parameter registry shared by flightctl and sim_bridge (DESIGN.md section 5, STYLE.md item 6).
+"""Parameter registry shared by flightctl and sim_bridge (README "Parameters").
 
 Every parameter is declared once as a :class:`Param`; a :class:`ParamSet` holds the current
 values and validates every write (from code, a file or MAVLink).  A rejected write changes

@@ -2,7 +2,7 @@
 
 Every trajectory has ``sample(t) -> Reference`` (t in s since the mission start), ``duration``
 (s, when the mission ends) and ``initial()`` (= ``sample(0)``).  The guidance (eq 31-33, with the
-corrections of DESIGN.md section 3) feeds forward the reference's acceleration, jerk and snap, so
+corrections of docs/paper_corrections.md) feeds forward the reference's acceleration, jerk and snap, so
 all of them are analytic.  ``sample`` runs once per control step at 1 kHz: plain ``math`` on
 floats; the numpy/scipy work (the minimum-snap solve) happens once, at construction.
 
@@ -41,7 +41,7 @@ def _vec3(name: str, value: Sequence[float]) -> Vec3:
 
 class _Trajectory:
     """What every trajectory shares: ``initial()``, the reference at t = 0 (an airborne start
-    puts the vehicle in trim there, DESIGN.md 3)."""
+    puts the vehicle in trim there, docs/paper_corrections.md)."""
 
     def initial(self) -> Reference:
         return self.sample(0.0)  # type: ignore[attr-defined]
@@ -49,7 +49,7 @@ class _Trajectory:
 
 class PaperTrajectory(_Trajectory):
     """The paper's mission (section 4): x, y sinusoids of period 10 s (eq 34-35) at height z0
-    (m), then from descent_start (s) a descent at descent_rate (m/s) down to z = 0 (DESIGN.md 3:
+    (m), then from descent_start (s) a descent at descent_rate (m/s) down to z = 0 (docs/paper_corrections.md:
     touchdown and end at t = duration = 50 s).  Defined for every t; z stays 0 after touchdown.
     The vertical velocity steps at the start of the descent and at touchdown, as in the paper."""
 

@@ -1,4 +1,4 @@
-"""The vehicle behind MAVLink: PX4's simulator protocol around the simulator core (DESIGN.md 4).
+"""The vehicle behind MAVLink: PX4's simulator protocol around the simulator core (docs/mavlink.md).
 
 :class:`VehicleEndpoint` owns the clock (lockstep or real time), turns each state sample into
 messages, applies HIL_ACTUATOR_CONTROLS and scores the flight against the truth.  The message

@@ -35,7 +35,7 @@ def _non_negative(name: str, value) -> float:
 
 
 class BandLimitedWhiteNoise:
-    """Simulink's Band-Limited White Noise block (DESIGN.md section 3's process noise).
+    """Simulink's Band-Limited White Noise block (docs/paper_corrections.md's process noise).
 
     At each t = k * sample_time (s) a new independent Gaussian vector of ``size`` components, each
     of std sqrt(power / sample_time), is drawn and held until the next sample instant (zero-order

@@ -14,7 +14,7 @@ from .wind import WIND_MODELS
 WIND_CODES = {name: i for i, name in enumerate(WIND_MODELS)}
 
 DECLARATIONS: tuple[Param, ...] = (
-    # true vehicle (Table 1, and DESIGN.md section 3 for what the paper omits)
+    # true vehicle (Table 1, and docs/paper_corrections.md for what the paper omits)
     _real("SIM_MASS", 0.58, 0.05, 20.0, "kg", "True mass"),
     _real("SIM_IXX", 0.01, 1e-5, 10.0, "kg m^2", "True roll inertia"),
     _real("SIM_IYY", 0.01, 1e-5, 10.0, "kg m^2", "True pitch inertia"),

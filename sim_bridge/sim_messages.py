@@ -1,6 +1,6 @@
 """The messages of PX4's simulator protocol as sim_bridge sends them: small functions of the
 simulator's state, each frame and unit conversion through :mod:`flightctl.frames`
-(DESIGN.md section 4), and the decoding of HIL_ACTUATOR_CONTROLS."""
+(docs/mavlink.md), and the decoding of HIL_ACTUATOR_CONTROLS."""
 from __future__ import annotations
 
 import math

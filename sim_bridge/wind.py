@@ -7,7 +7,7 @@ repeats its sequence).  ``velocity`` is called once per physics step with t non-
 is plain ``math`` on floats; stochastic models precompute their discrete filters at construction.
 
 Scenarios (:func:`make_wind`, names in :data:`WIND_MODELS`): ``none``, ``paper`` (eq 37),
-``constant``, ``gust``, ``dryden``, and ``strong`` / ``harder`` exactly as DESIGN.md section 3
+``constant``, ``gust``, ``dryden``, and ``strong`` / ``harder`` exactly as docs/paper_corrections.md
 defines ``strong_wind`` / ``harder_wind``.
 """
 from __future__ import annotations
@@ -330,11 +330,11 @@ class SumWind:
             model.reset()
 
 
-STRONG_GUST_DIRECTION = (1.0, 1.0, 0.5)  # DESIGN.md section 3, normalised by DiscreteGusts
+STRONG_GUST_DIRECTION = (1.0, 1.0, 0.5)  # docs/paper_corrections.md, normalised by DiscreteGusts
 
 
 def _design_wind(speed: float) -> SumWind:
-    """DESIGN.md section 3 strong_wind (speed 5) / harder_wind (10): steady + gusts + eq 37 shear."""
+    """docs/paper_corrections.md strong_wind (speed 5) / harder_wind (10): steady + gusts + eq 37 shear."""
     return SumWind(ConstantWind((speed, 0.0, 0.0)),
                    DiscreteGusts(speed, STRONG_GUST_DIRECTION, 2.0, 15.0, 10.0),
                    PaperShear())

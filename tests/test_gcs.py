@@ -1,4 +1,4 @@
-"""The ground-station port (flightctl.gcs, DESIGN.md section 4) against a pymavlink fake GCS.
+"""The ground-station port (flightctl.gcs, docs/mavlink.md) against a pymavlink fake GCS.
 
 A GroundStation on a free 127.0.0.1 port is serviced in the test's own loop with a fake flight
 loop whose state is known; the fake GCS is a MavLink UDP client (system 255, component 190).

@@ -1,4 +1,4 @@
-"""Guidance loop (section 3.1) with DESIGN.md section 3's corrections of eq 30-33, the tilt clamp,
+"""Guidance loop (section 3.1) with the corrections of docs/paper_corrections.md of eq 30-33, the tilt clamp,
 and the trim start on the reference."""
 import math
 
@@ -107,7 +107,7 @@ def test_tilt_clamp_limits_a_huge_position_error():
 
 @pytest.mark.parametrize("t0", [0.0, 3.3])
 def test_trim_start_is_what_guidance_commands(t0):
-    """DESIGN.md 3: start on the reference with the attitude (and rates) the guidance commands
+    """docs/paper_corrections.md: start on the reference with the attitude (and rates) the guidance commands
     for zero tracking error; the inner loop then sees e = 0 and e_dot = 0."""
     traj = PaperTrajectory()
     ref = traj.sample(t0)

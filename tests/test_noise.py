@@ -9,7 +9,7 @@ from sim_bridge.noise import BandLimitedWhiteNoise, SensorNoise
 
 pytestmark = pytest.mark.physics
 
-TS, POWER = 0.01, 4e-3  # DESIGN.md section 3's process noise
+TS, POWER = 0.01, 4e-3  # docs/paper_corrections.md's process noise
 
 
 def samples(noise, count, offset=0.5):

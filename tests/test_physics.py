@@ -1,7 +1,7 @@
 """Physics of the true plant: rigid body, rotors, aerodynamic disturbance (eq 5-15 as corrected by
-DESIGN.md section 3), ground effect and contact, integrator accuracy, motor lag.
+docs/paper_corrections.md), ground effect and contact, integrator accuracy, motor lag.
 
-Frames are the paper's: inertial North-West-Up, body Front-Left-Up (DESIGN.md section 2).
+Frames are the paper's: inertial North-West-Up, body Front-Left-Up (docs/frames.md).
 """
 import math
 
@@ -29,7 +29,7 @@ HOVER_T = VEH.mass * G / 4.0
 
 
 def command_for(thrust, vehicle=VEH):
-    """Rotor command of a thrust (DESIGN.md 4: T = T_max u^2)."""
+    """Rotor command of a thrust (docs/frames.md: T = T_max u^2)."""
     return math.sqrt(thrust / vehicle.thrust_max)
 
 
@@ -62,7 +62,7 @@ def test_hover_equilibrium_stays_put(frame, aero_on, height):
 
 
 def test_hover_in_ground_effect_needs_less_thrust():
-    """Eq 13 with DESIGN.md's fix: in ground effect the rotors lift K_g T, so m g / (4 K_g) per
+    """Eq 13 with the fix of docs/paper_corrections.md: in ground effect the rotors lift K_g T, so m g / (4 K_g) per
     rotor hovers at 0.3 m, while m g / 4 there climbs with (K_g - 1) g."""
     height = 0.3
     k_g = ground_effect_ratio(height, VEH.rotor_radius, VEH.ground_effect_min_height)
@@ -147,7 +147,7 @@ def test_allocation_inverse(frame):
 
 
 A_X = 0.25 / math.sqrt(2.0)
-# frame, rotor index (wire order), hub (x, y) in FLU, spin seen from above (DESIGN.md section 2):
+# frame, rotor index (wire order), hub (x, y) in FLU, spin seen from above (docs/frames.md):
 # a rotor spinning counter-clockwise pushes the body clockwise (-z) and vice versa.
 ROTORS = [
     ("plus", 0, (0.25, 0.0), "CW"),     # 1 front, +k_m
@@ -249,7 +249,7 @@ def skew(w):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_matches_eq_14_15_written_out(seed):
     """The code against the paper's closed forms, plus frame, far from the ground (K_g = 1),
-    with eq 15's stray 1 read as 0 (DESIGN.md 3)."""
+    with eq 15's stray 1 read as 0 (docs/paper_corrections.md)."""
     rng = np.random.default_rng(seed)
     euler = rng.uniform(-0.5, 0.5, 3)
     rot = np.array(quat_to_matrix(euler_to_quat(*euler)))
@@ -298,7 +298,7 @@ def test_ground_effect_ratio_shape():
 
 
 def test_ground_effect_adds_only_the_increment():
-    """DESIGN.md 3 (eq 14): f_D gets (K_g - 1) T along body z, not a second full thrust."""
+    """docs/paper_corrections.md (eq 14): f_D gets (K_g - 1) T along body z, not a second full thrust."""
     height = 0.2
     k_g = ground_effect_ratio(height, VEH.rotor_radius, VEH.ground_effect_min_height)
     thrusts = (1.0, 1.5, 1.2, 0.9)

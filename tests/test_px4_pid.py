@@ -6,7 +6,7 @@ Signs, from eq 1 (x_ddot = (cos phi sin theta cos psi + sin phi sin psi) T/m,
 y_ddot = (cos phi sin theta sin psi - sin phi cos psi) T/m) at psi = 0:
 - x_ddot = cos(phi) sin(theta) T/m: to go north (+x) the vehicle needs theta > 0.  In FLU a
   positive rotation about +y (left) turns the nose (+x) down, so "pitch toward north" (nose down)
-  is theta > 0 here, and theta < 0 only in PX4's NED/FRD (theta_ned = -theta_nwu, DESIGN.md 2).
+  is theta > 0 here, and theta < 0 only in PX4's NED/FRD (theta_ned = -theta_nwu, docs/frames.md).
   By eq 4, tau_theta = l (T_3 - T_1) > 0: the back rotor pushes harder than the front one.
 - y_ddot = -sin(phi) T/m: to go east (-y) the vehicle needs phi > 0 (right side down);
   tau_phi = l (T_2 - T_4) > 0: the left rotor pushes harder than the right one.

@@ -293,7 +293,7 @@ def strong_wind(variant, seconds=20.0):
 
 @pytest.mark.closed_loop
 def test_strong_wind_flight_beats_the_same_loop_without_learning():
-    """DESIGN.md 3 strong_wind (5 m/s steady + 5 m/s gust at 15 s) for 20 s, flown through the
+    """docs/paper_corrections.md strong_wind (5 m/s steady + 5 m/s gust at 15 s) for 20 s, flown through the
     flight loop (sim_bridge.harness.runner): measured 0.0057 m for trans, 0.018 m for trans_pid,
     gust peak 0.018 m (at the declared TRN_RATE_HZ 250 Hz; 0.00566 and 0.0180 m at 500 Hz), with
     the defaults softened for measured sensors (issue 9: filter 15 rad/s, k1 5.5, k4 4, Gamma 3;

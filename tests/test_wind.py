@@ -1,4 +1,4 @@
-"""Wind models: eq 37 shear, steady wind, 1-cos gusts, DESIGN.md scenarios, Dryden turbulence."""
+"""Wind models: eq 37 shear, steady wind, 1-cos gusts, the scenarios of docs/paper_corrections.md, Dryden turbulence."""
 import math
 
 import numpy as np

@@ -11,7 +11,7 @@ errors, gyro noise and bias, delay), scored on the TRUE plant state.  Variants:
   px4_pid          flightctl.control.px4_pid, gain preset "tuned" (PX4's cascade and structure,
                    its gains stiffened within PX4's ranges), on the declared vehicle
 Conditions: light_wind, light_strong, typical_wind, typical_strong (sensor preset x the paper's
-wind or strong_wind, DESIGN.md 3), seeds 1..N, mean and spread.  Delay sweep: typical noise in
+wind or strong_wind, docs/paper_corrections.md), seeds 1..N, mean and spread.  Delay sweep: typical noise in
 the paper's wind with SIM_SNS_DELAY = 0, 2, 5, 10, 20 ms; an entry "fails" when a flight
 diverged, saturated on more than 3 % of the steps or its position RMSE exceeded 0.08 m (the
 typical-noise acceptance of issue 9).  The 5 ms entry is the typical_wind flight.

@@ -3,7 +3,7 @@
 
 Flies the paper's scenario (eq 34-35 with the landing) in the conditions ideal, wind (eq 37) and
 wind + noise (averaged over seeds), and the ablation variants over ideal, wind, wind_noise,
-mismatch, strong_wind and harder_wind (DESIGN.md section 3).  Prints tables, optionally writes
+mismatch, strong_wind and harder_wind (docs/paper_corrections.md).  Prints tables, optionally writes
 JSON and PNG figures.  Runs are independent and seeded, spread over worker processes.
 
 Variants are parameter overrides (sim_bridge.harness.variants.VARIANTS) on top of --params, which is
@@ -218,7 +218,7 @@ def comparison_figure(records: dict, path: Path) -> None:
     for a in axes:
         a.grid(True, alpha=0.3), a.legend(loc="upper right")
     fig.suptitle(f"Position error in {COMPARISON_CONDITION.replace('_', ' ')} (5 m/s steady + 5 m/s gusts every 10 s "
-                 "from 15 s, DESIGN.md 3)")
+                 "from 15 s, docs/paper_corrections.md)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,6 +1,6 @@
 """Extreme learning machine basis mu(x) of eq 23: fixed random hidden layer, only W adapts.
 
-DESIGN.md 3: 20 sigmoid hidden units, input weights and biases U(-1, 1) from a seeded generator,
+docs/paper_corrections.md: 20 sigmoid hidden units, input weights and biases U(-1, 1) from a seeded generator,
 inputs normalised by a per-input scale so that each lies roughly in [-1, 1].
 """
 from __future__ import annotations

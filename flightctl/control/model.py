@@ -96,7 +96,7 @@ class AttitudeAltitudeModel:
         return [t if 0.0 <= t <= t_max else (t_max if t > t_max else 0.0) for t in thrusts], True
 
     def network_inputs(self, xi, u_prev) -> list[float]:
-        """ELM inputs (DESIGN.md 3): xi and the previous step's u, which breaks the loop u -> mu -> u."""
+        """ELM inputs (docs/paper_corrections.md): xi and the previous step's u, which breaks the loop u -> mu -> u."""
         return [xi[0], xi[1], xi[2], xi[3], u_prev[0], u_prev[1], u_prev[2], u_prev[3]]
 
 

@@ -15,7 +15,7 @@ e = xi - xi_des and e_D = xi_hat - xi:
     W_dot   = Gamma [mu (k2 s - k3 s_D)^T - sigma_W W]                                (eq 26)
     eta_dot = k2 s - k3 s_D - k4 k1 s_D                                               (eq 28)
 
-Eq 27 is printed without its dot; eq 28-29 differentiate to the corrected eq 27 (DESIGN.md 3).
+Eq 27 is printed without its dot; eq 28-29 differentiate to the corrected eq 27 (docs/paper_corrections.md).
 States integrate with explicit Euler at the control rate (stable for k1 dt <= about 1.2).
 Adaptation (W, eta) and the tracking integral freeze while the actuators saturate; the weight
 norm is bounded by projection.  All memory lives here and ``reset()`` clears it on purpose.

@@ -1,7 +1,7 @@
 """Beyond the paper: the composite-learning NN + DO on the translational loop (issue 7).
 
 The paper's controller acts on xi = [z, phi, theta, psi]; x and y get a plain PD guidance, which
-is where its Table 3 error comes from (uncompensated rotor drag, DESIGN.md 3).  The method is made
+is where its Table 3 error comes from (uncompensated rotor drag, docs/paper_corrections.md).  The method is made
 for any second-order system, so we apply it to the horizontal position as well:
 
     p_ddot = v + Delta_t(p_dot, v) + D_t(t),   p = (x, y)  (z stays in the inner loop)

@@ -92,7 +92,7 @@ def validated(values, param_set) -> dict:
 def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float | None = None,
                duration: float | None = None, record: bool = False, start: str = "air",
                progress=None, wind_options: dict | None = None,
-               initial_offset=None, controller="ndo", px4_gains: str = "tuned") -> FlightResult:
+               initial_offset=None, controller="ndo", px4_gains: str = "tuned", observers=()) -> FlightResult:
     """Fly the mission ``trajectory`` with the controller of ``controller_params`` on the
     simulator of ``sim_params`` through flightctl's flight loop, and score it (eq 36 RMSE of
     position and of xi over the flight, of the true plant state against the references).
@@ -103,7 +103,8 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     "ndo" (default), "px4_pid" (with the gain preset ``px4_gains``) or a factory, see
     :func:`make_controller`.  ``wind_options`` go to the wind model of ``SIM_WIND``
     (:func:`sim_bridge.wind.make_wind`); ``initial_offset`` (m, NWU) is added to the trim start's
-    position (airborne start only)."""
+    position (airborne start only).  ``observers`` get every step as the flight loop's observers
+    do (``write_step(t, sample, out, controller, commands, latency_us)``)."""
     controller_params = validated(controller_params, default_params())
     sim_params = validated(sim_params, default_sim_params())
     if start not in STARTS:
@@ -124,7 +125,7 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     score = _TruthScore(transport, controller_params, record)
     loop = FlightLoop(transport, controller_params, trajectory,
                       LoopOptions(lockstep=True, rate_hz=rate, quiet=True, prepare=False),
-                      observers=[score],
+                      observers=[score, *observers],
                       controller_factory=lambda params: make_controller(controller, params, px4_gains))
     summary = loop.run()
     return score.result(dt, sim, summary)

@@ -1,4 +1,4 @@
-"""The named test conditions of the paper and of DESIGN.md section 3, defined once.
+"""The named test conditions of the paper and of docs/paper_corrections.md, defined once.
 
 A condition is a change to the simulator's parameters (wind, noise, seed) and, for ``mismatch``,
 to the controller's nominal model.  Used by the reproduction, the tests and the campaigns.
@@ -29,7 +29,7 @@ def apply_condition(name: str, controller_params: dict, sim_params: dict, seed: 
     sim = dict(sim_params)
     sim.update(sim_changes)
     sim["SIM_SEED"] = int(seed)
-    for key, factor in nominal_factors.items():  # mass +30 %, inertia -30 % (DESIGN.md 3)
+    for key, factor in nominal_factors.items():  # mass +30 %, inertia -30 % (docs/paper_corrections.md)
         ctrl[key] = ctrl[key] * factor
     return ctrl, sim
 

@@ -1,4 +1,4 @@
-"""The paper's aerodynamic disturbance model, eq 5-15, with DESIGN.md section 3's corrections.
+"""The paper's aerodynamic disturbance model, eq 5-15, with the corrections of docs/paper_corrections.md.
 
 All vectors in the paper's frames: inertial NWU, body FLU.  Plain floats for speed (called four
 times per RK4 step).
@@ -13,7 +13,7 @@ from .vehicle import VehicleParams
 def ground_effect_ratio(height: float, rotor_radius: float, min_height: float) -> float:
     """K_g = T_IGE / T_OGE of eq 13 (Cheeseman-Bennett), height clamped at ``min_height``.
 
-    DESIGN.md 3: the printed clamp z >= d is below the singularity z = r/4 for any real rotor;
+    docs/paper_corrections.md: the printed clamp z >= d is below the singularity z = r/4 for any real rotor;
     we clamp at max(d, r/2), so 1 <= K_g <= 4/3, and K_g -> 1 far from the ground.
     """
     z = height if height > min_height else min_height
@@ -30,9 +30,9 @@ def aerodynamic_disturbance(vehicle: VehicleParams, rotation: Mat3, velocity_wor
     - eq 6: per-rotor relative velocity V_i = V_r - Omega x r_i (r_i the hub position);
     - eq 9, 11: H_i = c T_i V_h,i (rotor drag, horizontal in the body frame);
     - eq 12: tau_D,i = [x_i, y_i, d] x H_i;
-    - eq 13-14 with DESIGN.md's fix: ground effect adds (K_g - 1) T_i along body z at each rotor
+    - eq 13-14 with the fix of docs/paper_corrections.md: ground effect adds (K_g - 1) T_i along body z at each rotor
       (not a second full thrust), so it adds (K_g - 1) T to f_D and the matching roll/pitch moment.
-    The stray ``1`` in eq 15's second row is not reproduced (DESIGN.md 3).
+    The stray ``1`` in eq 15's second row is not reproduced (docs/paper_corrections.md).
     """
     rel = mat_t_vec(rotation, (wind_world[0] - velocity_world[0],
                                wind_world[1] - velocity_world[1],

@@ -4,7 +4,7 @@ State vector (13 floats, paper frames): position NWU (m), velocity NWU (m/s), qu
 body FLU -> NWU (w, x, y, z), body rates FLU (rad/s).
 
     m p_ddot = R (T e3 + f_D) - m g e3 (+ process noise)        (eq 1 with the full R)
-    I w_dot  = tau + tau_D - w x I w   (+ process noise)         (eq 2 corrected: DESIGN.md 3)
+    I w_dot  = tau + tau_D - w x I w   (+ process noise)         (eq 2 corrected: docs/paper_corrections.md)
     q_dot    = 1/2 q (x) (0, w)
 
 Speed (issue 5): the thrusts are held over an RK4 step, so every sum over the rotors that does
@@ -97,7 +97,7 @@ def _derivative(state, sums: RotorSums, wind_world, vehicle: VehicleParams, acce
         dx, dy, dz = wind_world[0] - vx, wind_world[1] - vy, wind_world[2] - vz
         relx = r00 * dx + r10 * dy + r20 * dz
         rely = r01 * dx + r11 * dy + r21 * dz
-        # eq 13 with DESIGN.md 3's clamp: K_g - 1, the ground effect's fraction of each thrust
+        # eq 13 with docs/paper_corrections.md's clamp: K_g - 1, the ground effect's fraction of each thrust
         z_min = vehicle.ground_effect_min_height
         z = pz if pz > z_min else z_min
         ratio = vehicle.rotor_radius / (4.0 * z)

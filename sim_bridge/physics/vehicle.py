@@ -1,4 +1,4 @@
-"""The true vehicle's description: mass, inertia, rotor geometry, aerodynamics (Table 1, DESIGN.md 3)."""
+"""The true vehicle's description: mass, inertia, rotor geometry, aerodynamics (Table 1, docs/paper_corrections.md)."""
 from __future__ import annotations
 
 import math
@@ -16,8 +16,8 @@ class VehicleParams:
     rotor_height: float = 0.0188            # m, Table 1 (d): rotor plane above the CoG
     inertia: tuple[float, float, float] = (0.01, 0.01, 0.02)  # kg m^2, Table 1
     yaw_moment_coeff: float = 0.6059        # m, Table 1 "K_m" (eq 4's k_m)
-    rotor_drag_coeff: float = 0.036         # s/m, c of eq 11 (DESIGN.md 3)
-    rotor_radius: float = 0.10              # m, r of eq 13 (DESIGN.md 3)
+    rotor_drag_coeff: float = 0.036         # s/m, c of eq 11 (docs/paper_corrections.md)
+    rotor_radius: float = 0.10              # m, r of eq 13 (docs/paper_corrections.md)
     thrust_max: float = 4.0                 # N per rotor (T = T_max u^2)
     motor_time_constant: float = 0.0        # s, first-order rotor lag; 0 = none (the paper)
     ground_clamp_height: float = 0.0188     # m, the paper's d clamp of eq 13 (raised to r/2)
@@ -42,6 +42,6 @@ class VehicleParams:
         object.__setattr__(self, "rotor_columns", (
             tuple(x for x, _ in geometry.positions), tuple(y for _, y in geometry.positions),
             tuple(geometry.yaw_sign), tuple(x * x + y * y for x, y in geometry.positions)))
-        # DESIGN.md 3: eq 13 is singular at z = r/4; clamp the height at max(d, r/2): K_g <= 4/3
+        # docs/paper_corrections.md: eq 13 is singular at z = r/4; clamp the height at max(d, r/2): K_g <= 4/3
         object.__setattr__(self, "ground_effect_min_height",
                            max(self.ground_clamp_height, 0.5 * self.rotor_radius))
