@@ -82,8 +82,16 @@ def state_derivative(state, thrusts, wind_world, vehicle: VehicleParams,
 
 
 def _derivative(state, sums: RotorSums, wind_world, vehicle: VehicleParams, accel_noise,
-                aero_on: bool) -> list[float]:
-    px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = state
+                aero_on: bool, slope=None, h: float = 0.0) -> list[float]:
+    """d(state)/dt at ``state + h * slope`` (an RK4 stage; ``slope`` None: at ``state``)."""
+    if slope is None:
+        px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = state
+    else:  # the stage's state, formed here as s + h k (the same arithmetic as a list of them)
+        s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = state
+        k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12 = slope
+        px, py, pz, vx, vy, vz = s0 + h * k0, s1 + h * k1, s2 + h * k2, s3 + h * k3, s4 + h * k4, s5 + h * k5
+        qw, qx, qy, qz = s6 + h * k6, s7 + h * k7, s8 + h * k8, s9 + h * k9
+        wx, wy, wz = s10 + h * k10, s11 + h * k11, s12 + h * k12
     # R = quat_to_matrix(q), inline
     xx, yy, zz = qx * qx, qy * qy, qz * qz
     xy, xz, yz = qx * qy, qx * qz, qy * qz
@@ -136,9 +144,9 @@ def rk4_step(state, thrusts, wind_world, vehicle: VehicleParams, dt: float,
     sums = RotorSums.of(vehicle, thrusts)
     k1 = f(state, sums, wind_world, vehicle, accel_noise, aero_on)
     h = 0.5 * dt
-    k2 = f([s + h * k for s, k in zip(state, k1)], sums, wind_world, vehicle, accel_noise, aero_on)
-    k3 = f([s + h * k for s, k in zip(state, k2)], sums, wind_world, vehicle, accel_noise, aero_on)
-    k4 = f([s + dt * k for s, k in zip(state, k3)], sums, wind_world, vehicle, accel_noise, aero_on)
+    k2 = f(state, sums, wind_world, vehicle, accel_noise, aero_on, k1, h)
+    k3 = f(state, sums, wind_world, vehicle, accel_noise, aero_on, k2, h)
+    k4 = f(state, sums, wind_world, vehicle, accel_noise, aero_on, k3, dt)
     c = dt / 6.0
     new = [s + c * (a + 2.0 * (b + cc) + d) for s, a, b, cc, d in zip(state, k1, k2, k3, k4)]
     qw, qx, qy, qz = new[6:10]
