@@ -16,7 +16,9 @@ import pytest
 from flightctl.param_decls import default_params
 from sim_bridge.harness import campaign
 from sim_bridge.harness.campaign_run import ResultStore, fly
-from sim_bridge.harness.campaign_spec import SpecError, load_spec, plan, sim_seed, unit_samples
+from sim_bridge.harness.campaign_inputs import SpecError, sim_seed, unit_samples
+from sim_bridge.harness.campaign_plan import plan
+from sim_bridge.harness.campaign_spec import load_spec
 
 pytestmark = pytest.mark.closed_loop
 

@@ -2,7 +2,7 @@
 hold, and how does it compare with the baseline?  Flies thousands of in-process flights on Dask.
 
 ``python -m sim_bridge.harness.campaign SPEC.toml`` (or ``flightctl campaign SPEC.toml``) reads the spec
-(sim_bridge/harness/campaign_spec.py documents it; campaigns/ has two examples), checks it completely,
+(sim_bridge/harness/campaign_spec.py documents it, with campaign_inputs.py, campaign_wind.py and campaign_plan.py; campaigns/ has two examples), checks it completely,
 then flies every variant on every disturbance sample on a dask.distributed LocalCluster (one
 single-threaded worker process per core, closed at the end) or, with ``--scheduler``, on an
 existing Dask cluster.  Each result is appended to ``OUT/results.jsonl`` as it arrives; running
@@ -23,7 +23,9 @@ from pathlib import Path
 
 from . import campaign_report as report
 from .campaign_run import ResultsFileError, ResultStore, Progress, dask_client, fly_all, fly_traces
-from .campaign_spec import METRIC_DOCS, SpecError, input_help, load_spec, plan
+from .campaign_inputs import SpecError, input_help
+from .campaign_plan import plan
+from .campaign_spec import METRIC_DOCS, load_spec
 
 EXIT_SPEC, EXIT_FLIGHT_ERRORS, EXIT_INTERRUPTED = 2, 1, 130
 

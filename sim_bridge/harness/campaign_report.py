@@ -14,7 +14,8 @@ import numpy as np
 
 from flightctl.param_decls import default_params
 
-from .campaign_spec import METRICS, CampaignSpec, Flight
+from .campaign_plan import Flight
+from .campaign_spec import METRICS, CampaignSpec
 
 ENVELOPE_MAX_LEVELS = 20  # an envelope input with more distinct values is binned
 ENVELOPE_BINS = 10
@@ -195,7 +196,7 @@ def write_best_params(spec: CampaignSpec, ranked: list[dict], controllers: dict,
 # --- figures ------------------------------------------------------------------------------------------
 def _label(name: str) -> str:
     """An input's name with its unit, for axes."""
-    from .campaign_spec import INPUTS
+    from .campaign_inputs import INPUTS
     from ..param_decls import default_sim_params
 
     sim = default_sim_params()

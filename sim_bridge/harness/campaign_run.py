@@ -27,7 +27,7 @@ import numpy as np
 
 from flightctl.trajectory import make_trajectory
 
-from .campaign_spec import Flight
+from .campaign_plan import Flight
 from .runner import run_flight
 
 RESULTS_FORMAT = 1

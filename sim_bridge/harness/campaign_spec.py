@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import difflib
 import hashlib
-import itertools
 import json
 import math
 import os
@@ -29,19 +28,15 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-from scipy import stats
-from scipy.stats import qmc
-
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
 from flightctl.trajectory import make_trajectory
 
-from ..param_decls import WIND_CODES, default_sim_params
+from ..param_decls import default_sim_params
 from ..simulation import control_divider
-from ..wind import W20_KNOTS, WIND_MODELS, make_wind
+from .campaign_inputs import (DERIVED_SIM, INPUTS, SECTIONS, SpecError, check_domain, check_keys,
+                              is_number, number, param_input_decl, parse_dist)
 
-SIM_SEED_MODULUS = 1_000_001  # SIM_SEED is declared 0 .. 1000000
 METRICS = ("rmse_position", "rmse_xi", "max_error", "saturation_fraction", "diverged",
            "touchdown_speed", "rms_thrust_change")
 METRIC_DOCS = {
@@ -58,240 +53,7 @@ STATISTICS = ("median", "mean", "max", "failure_rate")  # and pNN, e.g. p95
 DEFAULT_SUMMARY = ("rmse_position", "rmse_xi", "max_error")
 
 
-SECTIONS = ("campaign", "flight", "variants", "sampling", "inputs", "metrics", "report", "tune")
 
-
-class SpecError(ValueError):
-    """A campaign spec that cannot be flown: ``file: key: reason``."""
-
-
-# --- inputs: what a spec may vary ---------------------------------------------------------------
-@dataclass(frozen=True)
-class InputDecl:
-    unit: str
-    doc: str
-    lo: float | None = None          # domain, inclusive unless open_lo / open_hi
-    hi: float | None = None
-    open_lo: bool = False
-    values: tuple | None = None      # categorical domain
-    integer: bool = False
-
-
-INPUTS: dict[str, InputDecl] = {
-    "wind_model": InputDecl("-", f"wind model ({', '.join(WIND_MODELS)}); default: SIM_WIND",
-                            values=WIND_MODELS),
-    "wind_speed": InputDecl("m/s", "steady wind (constant; dryden's mean wind), gust peak (gust),"
-                            " eq 37 amplitude (paper)", lo=0.0),
-    "wind_toward_deg": InputDecl("deg", "horizontal direction the air moves toward, from north (+x)"
-                                 " toward west (+y)"),
-    "wind_elevation_deg": InputDecl("deg", "angle of that direction above the horizontal",
-                                    lo=-90.0, hi=90.0),
-    "gust_start_s": InputDecl("s", "start of the first 1-cos gust (gust)", lo=0.0),
-    "gust_period_s": InputDecl("s", "time between gust starts (gust; >= gust_length_s)", lo=0.0,
-                               open_lo=True),
-    "gust_length_s": InputDecl("s", "duration of one gust (gust)", lo=0.0, open_lo=True),
-    "turbulence": InputDecl("-", "Dryden intensity (dryden)", values=tuple(W20_KNOTS)),
-    "turbulence_altitude_m": InputDecl("m", "reference height of the Dryden scales (dryden)",
-                                       lo=0.0, hi=304.8),
-    "mass_factor": InputDecl("-", "true mass = SIM_MASS x factor (the controller keeps its VEH_MASS)",
-                             lo=0.0, open_lo=True),
-    "inertia_factor": InputDecl("-", "true SIM_IXX, SIM_IYY, SIM_IZZ x factor", lo=0.0, open_lo=True),
-    "drag_factor": InputDecl("-", "true rotor drag SIM_DRAG_C x factor", lo=0.0),
-    "offset_x_m": InputDecl("m", "initial position offset from the trim start, north"),
-    "offset_y_m": InputDecl("m", "initial position offset, west"),
-    "offset_z_m": InputDecl("m", "initial position offset, up"),
-}
-# SIM_ parameters set directly (absolute values) are inputs too, except these:
-DERIVED_SIM = {"SIM_SEED": "it is derived from the campaign seed and the sample index",
-               "SIM_WIND": "use the input wind_model"}
-WIND_INPUTS = ("wind_speed", "wind_toward_deg", "wind_elevation_deg", "gust_start_s",
-               "gust_period_s", "gust_length_s", "turbulence", "turbulence_altitude_m")
-DRYDEN_MIN_AIRSPEED_MPS = 1.0  # Dryden's V = max(wind_speed, this): the air passing a hovering vehicle
-
-
-def input_help() -> str:
-    """The inputs a spec may vary, one a line (for --help)."""
-    lines = [f"  {name:<22} [{d.unit}] {d.doc}" for name, d in INPUTS.items()]
-    lines.append("  SIM_...                any sim_bridge parameter (absolute value), except "
-                 + ", ".join(DERIVED_SIM))
-    return "\n".join(lines)
-
-
-# --- distributions -----------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Dist:
-    """One input's distribution: fixed, uniform, normal (optionally truncated), choice or grid."""
-
-    kind: str
-    args: tuple = ()
-    weights: tuple | None = None
-    lo: float | None = None          # normal truncation
-    hi: float | None = None
-
-    @property
-    def sampled(self) -> bool:
-        return self.kind in ("uniform", "normal", "choice")
-
-    def grid_values(self) -> tuple:
-        return self.args if self.kind in ("grid", "choice") else ((self.args[0],) if self.kind == "fixed" else ())
-
-    def support(self) -> tuple[float, float] | None:
-        """(lowest, highest) value for numeric kinds, None for categorical values."""
-        if self.kind == "uniform":
-            return self.args
-        if self.kind == "normal":
-            return (-math.inf if self.lo is None else self.lo, math.inf if self.hi is None else self.hi)
-        values = self.grid_values()
-        if all(_is_number(v) for v in values):
-            return (min(values), max(values))
-        return None
-
-    def from_unit(self, u: float):
-        """The value at unit-interval coordinate u in [0, 1) (inverse CDF)."""
-        if self.kind == "fixed":
-            return self.args[0]
-        if self.kind == "uniform":
-            lo, hi = self.args
-            return float(lo + u * (hi - lo))
-        if self.kind == "normal":
-            mean, std = self.args
-            a = 0.0 if self.lo is None else stats.norm.cdf((self.lo - mean) / std)
-            b = 1.0 if self.hi is None else stats.norm.cdf((self.hi - mean) / std)
-            p = min(max(a + u * (b - a), 1e-15), 1.0 - 1e-15)
-            x = float(mean + std * stats.norm.ppf(p))
-            return min(max(x, -math.inf if self.lo is None else self.lo),
-                       math.inf if self.hi is None else self.hi)
-        # choice (and grid when drawn at random, as in a random gain search)
-        weights = self.weights or (1.0,) * len(self.args)
-        cumulative = np.cumsum(weights) / float(sum(weights))
-        return self.args[min(int(np.searchsorted(cumulative, u, side="right")), len(self.args) - 1)]
-
-    def describe(self) -> str:
-        if self.kind == "fixed":
-            return repr(self.args[0])
-        if self.kind == "normal":
-            cut = "" if self.lo is None and self.hi is None else f" in [{self.lo}, {self.hi}]"
-            return f"normal(mean {self.args[0]}, std {self.args[1]}){cut}"
-        return f"{self.kind}({', '.join(map(str, self.args))})"
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _number(where: str, v, what: str = "a finite number") -> float:
-    if not _is_number(v):
-        raise SpecError(f"{where}: expected {what}, got {v!r}")
-    return v
-
-
-def parse_dist(where: str, raw) -> Dist:
-    """A distribution from its TOML value: a plain value (fixed), or a table with one of
-    ``uniform = [lo, hi]``, ``normal = [mean, std]`` (with optional ``min`` / ``max``),
-    ``choice = [...]`` (with optional ``weights``), ``grid = [...]`` or
-    ``grid = {start, stop, num}``."""
-    if isinstance(raw, (bool, int, float, str)):
-        if isinstance(raw, float) and not math.isfinite(raw):
-            raise SpecError(f"{where}: value must be finite, got {raw!r}")
-        return Dist("fixed", (raw,))
-    if isinstance(raw, list):
-        raise SpecError(f"{where}: a list is ambiguous; write {{choice = [...]}} to draw one at "
-                        "random or {grid = [...]} to fly each")
-    if not isinstance(raw, dict):
-        raise SpecError(f"{where}: expected a value or a distribution table, got {raw!r}")
-    kinds = [k for k in ("uniform", "normal", "choice", "grid") if k in raw]
-    if len(kinds) != 1:
-        raise SpecError(f"{where}: a distribution table needs exactly one of uniform, normal, "
-                        f"choice, grid (got {', '.join(sorted(raw)) or 'none'})")
-    kind = kinds[0]
-    allowed = {"uniform": {"uniform"}, "normal": {"normal", "min", "max"},
-               "choice": {"choice", "weights"}, "grid": {"grid"}}[kind]
-    _check_keys(where, raw, allowed)
-    value = raw[kind]
-    if kind == "uniform":
-        if not (isinstance(value, list) and len(value) == 2):
-            raise SpecError(f"{where}.uniform: expected [low, high], got {value!r}")
-        lo, hi = (_number(f"{where}.uniform", v) for v in value)
-        if not lo < hi:
-            raise SpecError(f"{where}.uniform: impossible range [{lo}, {hi}]: need low < high "
-                            "(for a constant write the value itself)")
-        return Dist("uniform", (lo, hi))
-    if kind == "normal":
-        if not (isinstance(value, list) and len(value) == 2):
-            raise SpecError(f"{where}.normal: expected [mean, std], got {value!r}")
-        mean, std = (_number(f"{where}.normal", v) for v in value)
-        if not std > 0.0:
-            raise SpecError(f"{where}.normal: std must be > 0, got {std}")
-        lo = None if "min" not in raw else _number(f"{where}.min", raw["min"])
-        hi = None if "max" not in raw else _number(f"{where}.max", raw["max"])
-        if lo is not None and hi is not None and not lo < hi:
-            raise SpecError(f"{where}: impossible range: min ({lo}) must be below max ({hi})")
-        a = 0.0 if lo is None else stats.norm.cdf((lo - mean) / std)
-        b = 1.0 if hi is None else stats.norm.cdf((hi - mean) / std)
-        if not b - a > 1e-9:
-            raise SpecError(f"{where}: impossible range: [{lo}, {hi}] lies more than 6 std from "
-                            f"the mean {mean}")
-        return Dist("normal", (mean, std), lo=lo, hi=hi)
-    if kind == "grid" and isinstance(value, dict):
-        _check_keys(f"{where}.grid", value, {"start", "stop", "num"}, required={"start", "stop", "num"})
-        start, stop = _number(f"{where}.grid.start", value["start"]), _number(f"{where}.grid.stop", value["stop"])
-        num = value["num"]
-        if not (isinstance(num, int) and not isinstance(num, bool) and num >= 1):
-            raise SpecError(f"{where}.grid.num: expected a positive integer, got {num!r}")
-        if num > 1 and not start < stop:
-            raise SpecError(f"{where}.grid: impossible range: start ({start}) must be below stop ({stop})")
-        value = [round(float(v), 12) for v in np.linspace(start, stop, num)]
-    if not (isinstance(value, list) and value):
-        raise SpecError(f"{where}.{kind}: expected a non-empty list, got {value!r}")
-    for v in value:
-        if not (isinstance(v, (str, bool)) or _is_number(v)):
-            raise SpecError(f"{where}.{kind}: values must be numbers or strings, got {v!r}")
-    if len(set(map(repr, value))) != len(value):
-        raise SpecError(f"{where}.{kind}: repeated values in {value!r}")
-    weights = None
-    if "weights" in raw:
-        weights = raw["weights"]
-        if not (isinstance(weights, list) and len(weights) == len(value)
-                and all(_is_number(w) and w >= 0 for w in weights) and sum(weights) > 0):
-            raise SpecError(f"{where}.weights: expected {len(value)} non-negative numbers with a "
-                            f"positive sum, got {weights!r}")
-        weights = tuple(float(w) for w in weights)
-    return Dist(kind, tuple(value), weights=weights)
-
-
-def check_domain(where: str, dist: Dist, decl: InputDecl) -> None:
-    """Refuse a distribution that can reach values outside its input's domain."""
-    if decl.values is not None:
-        if dist.kind in ("uniform", "normal"):
-            raise SpecError(f"{where}: takes one of {', '.join(decl.values)} (fixed, choice or "
-                            f"grid), not a {dist.kind} distribution")
-        bad = [v for v in dist.grid_values() if v not in decl.values]
-        if bad:
-            raise SpecError(f"{where}: {bad[0]!r} is not allowed; one of {', '.join(decl.values)}")
-        return
-    support = dist.support()
-    if support is None:
-        raise SpecError(f"{where}: expected numbers, got {dist.describe()}")
-    if decl.integer:
-        if dist.kind in ("uniform", "normal"):
-            raise SpecError(f"{where}: an integer parameter takes choice or grid values, not {dist.kind}")
-        bad = [v for v in dist.grid_values() if not (isinstance(v, int) or float(v).is_integer())]
-        if bad:
-            raise SpecError(f"{where}: {bad[0]!r} is not an integer")
-    lo, hi = support
-    unit = "" if decl.unit in ("-", "") else f" {decl.unit}"
-    if decl.lo is not None and (lo < decl.lo or (decl.open_lo and lo <= decl.lo)):
-        bound = "above" if decl.open_lo else "at least"
-        raise SpecError(f"{where}: impossible range: {dist.describe()} reaches {lo}, but the value "
-                        f"must be {bound} {decl.lo}{unit}")
-    if decl.hi is not None and hi > decl.hi:
-        raise SpecError(f"{where}: impossible range: {dist.describe()} reaches {hi}, but the value "
-                        f"must be at most {decl.hi}{unit}")
-
-
-def _param_input_decl(param) -> InputDecl:
-    return InputDecl(param.unit, param.short, lo=param.min, hi=param.max,
-                     integer=param.ptype == "INT32")
 
 
 # --- spec ---------------------------------------------------------------------------------------
@@ -359,19 +121,6 @@ class CampaignSpec:
         blob = json.dumps({"spec": flying, "files": self.files, "mode": mode}, sort_keys=True,
                           default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _check_keys(where: str, table: dict, allowed: set, required: set = frozenset()) -> None:
-    for key in table:
-        if key not in allowed and where and key in SECTIONS:
-            raise SpecError(f"{where}.{key}: unknown key; {key} belongs at the top level (a key "
-                            "after a [table] header belongs to that table)")
-        if key not in allowed:
-            close = difflib.get_close_matches(key, sorted(allowed), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else f" (allowed: {', '.join(sorted(allowed))})"
-            raise SpecError(f"{where + '.' if where else ''}{key}: unknown key{hint}")
-    for key in sorted(required - set(table)):
-        raise SpecError(f"{where + '.' if where else ''}{key}: missing (required)")
 
 
 def _table(where: str, raw: dict, key: str, default=None) -> dict:
@@ -459,7 +208,7 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
 
     base_dir = path.parent
     files: dict = {}
-    _check_keys("", raw, set(SECTIONS))
+    check_keys("", raw, set(SECTIONS))
     for section in ("campaign", "variants", "sampling"):
         if section not in raw:
             misplaced = [k for k, v in raw.items() if isinstance(v, dict) and section in v]
@@ -468,13 +217,13 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
                                 "top level (a key after a [table] header belongs to that table)")
             raise SpecError(f"{section}: missing (required)")
     camp = _table("", raw, "campaign")
-    _check_keys("campaign", camp, {"name", "seed", "description"}, required={"seed"})
+    check_keys("campaign", camp, {"name", "seed", "description"}, required={"seed"})
     name = _str("campaign.name", camp.get("name", path.stem))
     seed = _int("campaign.seed", camp["seed"])
     description = _str("campaign.description", camp.get("description", ""))
 
     flight = _table("", raw, "flight")
-    _check_keys("flight", flight, {"params", "sim_params", "trajectory", "trajectory_options",
+    check_keys("flight", flight, {"params", "sim_params", "trajectory", "trajectory_options",
                                    "duration", "control_rate_hz", "start"})
     root = Path(__file__).resolve().parent.parent
     ctrl_default = flight.get("params", os.path.relpath(root / "params/paper.params", base_dir))
@@ -488,12 +237,12 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
     except (ValueError, TypeError) as e:
         raise SpecError(f"flight.trajectory: {e}") from None
     duration = flight.get("duration")
-    if duration is not None and not (_is_number(duration) and duration > 0):
+    if duration is not None and not (is_number(duration) and duration > 0):
         raise SpecError(f"flight.duration: expected a number of seconds > 0, got {duration!r}")
     rate = flight.get("control_rate_hz")
     if rate is not None:
         decl = default_params().decl("LOOP_RATE_HZ")
-        if not (_is_number(rate) and decl.min <= rate <= decl.max):
+        if not (is_number(rate) and decl.min <= rate <= decl.max):
             raise SpecError(f"flight.control_rate_hz: expected {decl.min:g} .. {decl.max:g} Hz "
                             f"(LOOP_RATE_HZ's range), got {rate!r}")
         try:
@@ -515,7 +264,7 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
         where = f"variants.{vname}"
         if not isinstance(vraw, dict):
             raise SpecError(f"{where}: expected a table (controller, variant, px4_gains, params, set)")
-        _check_keys(where, vraw, {"controller", "variant", "px4_gains", "params", "set"})
+        check_keys(where, vraw, {"controller", "variant", "px4_gains", "params", "set"})
         controller = _str(f"{where}.controller", vraw.get("controller", "ndo"), CONTROLLERS)
         px4_gains = "tuned"
         if controller == "ndo":
@@ -552,7 +301,7 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
 
     # sampling and inputs
     sampling = _table("", raw, "sampling")
-    _check_keys("sampling", sampling, {"samples", "method"}, required={"samples"})
+    check_keys("sampling", sampling, {"samples", "method"}, required={"samples"})
     samples = _int("sampling.samples", sampling["samples"], 1)
     method = _str("sampling.method", sampling.get("method", "random"), ("random", "lhs"))
     sim_decls = default_sim_params()
@@ -564,7 +313,7 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
         if iname in INPUTS:
             decl = INPUTS[iname]
         elif iname in sim_decls:
-            decl = _param_input_decl(sim_decls.decl(iname))
+            decl = param_input_decl(sim_decls.decl(iname))
         else:
             allowed = [*INPUTS, *(n for n in sim_decls.names() if n not in DERIVED_SIM)]
             close = difflib.get_close_matches(iname, allowed, n=1)
@@ -579,7 +328,7 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
 
     # metrics and report
     metrics = _table("", raw, "metrics")
-    _check_keys("metrics", metrics, {"summary", "failure"})
+    check_keys("metrics", metrics, {"summary", "failure"})
     summary = metrics.get("summary", list(DEFAULT_SUMMARY))
     if not (isinstance(summary, list) and summary):
         raise SpecError(f"metrics.summary: expected a non-empty list of metrics, got {summary!r}")
@@ -588,9 +337,9 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
     failure = _table("metrics.", metrics, "failure")
     for m, threshold in failure.items():
         _str("metrics.failure", m, [x for x in METRICS if x != "diverged"])
-        _number(f"metrics.failure.{m}", threshold)
+        number(f"metrics.failure.{m}", threshold)
     report = _table("", raw, "report")
-    _check_keys("report", report, {"envelope", "worst", "worst_by"})
+    check_keys("report", report, {"envelope", "worst", "worst_by"})
     envelope = report.get("envelope", "wind_speed" if "wind_speed" in inputs else None)
     if envelope is not None:
         _str("report.envelope", envelope)
@@ -613,7 +362,7 @@ def _parse(path: Path, raw: dict) -> CampaignSpec:
 
 def _parse_tune(raw: dict, variants: dict, seed: int, samples: int) -> TuneSpec:
     tune = _table("", raw, "tune")
-    _check_keys("tune", tune, {"variant", "method", "candidates", "seed", "metric", "statistic",
+    check_keys("tune", tune, {"variant", "method", "candidates", "seed", "metric", "statistic",
                                "samples", "gains", "include_base"}, required={"gains"})
     variant = _str("tune.variant", tune.get("variant", next(iter(variants))), list(variants))
     if variants[variant].controller != "ndo":
@@ -637,7 +386,7 @@ def _parse_tune(raw: dict, variants: dict, seed: int, samples: int) -> TuneSpec:
         dist = parse_dist(where, graw)
         if method == "grid" and dist.kind in ("uniform", "normal"):
             raise SpecError(f"{where}: a grid search takes grid or choice values, not {dist.kind}")
-        check_domain(where, dist, _param_input_decl(decls.decl(gname)))
+        check_domain(where, dist, param_input_decl(decls.decl(gname)))
         gains[gname] = dist
     if not gains:
         raise SpecError("tune.gains: name at least one gain to search")
@@ -653,191 +402,3 @@ def _parse_tune(raw: dict, variants: dict, seed: int, samples: int) -> TuneSpec:
                     gains=gains, include_base=include_base)
 
 
-# --- sampling -----------------------------------------------------------------------------------
-def unit_samples(dists: dict, n: int, method: str, seed: int) -> list[dict]:
-    """Row i: {name: value} of sample i, a pure function of (dists, n, method, seed, i)."""
-    sampled = [k for k, d in dists.items() if d.sampled]
-    grid_names = [k for k, d in dists.items() if d.kind == "grid"]
-    grid = list(itertools.product(*(dists[k].args for k in grid_names)))
-    if method == "lhs" and sampled:
-        generator = np.random.default_rng(np.random.SeedSequence(seed))
-        design = qmc.LatinHypercube(d=len(sampled), rng=generator).random(n)
-    rows = []
-    for i in range(n):
-        if method == "lhs":
-            u = design[i] if sampled else ()
-        else:
-            u = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 0))).random(len(sampled))
-        row = {}
-        for k, d in dists.items():
-            if d.kind == "fixed":
-                row[k] = d.args[0]
-            elif d.kind == "grid":
-                row[k] = grid[i % len(grid)][grid_names.index(k)]
-        for k, x in zip(sampled, u):
-            row[k] = dists[k].from_unit(float(x))
-        rows.append({k: row[k] for k in dists})
-    return rows
-
-
-def sim_seed(campaign_seed: int, sample: int) -> int:
-    """SIM_SEED of sample ``sample`` (module docstring)."""
-    state = np.random.SeedSequence(campaign_seed, spawn_key=(sample, 1)).generate_state(1)[0]
-    return int(state) % SIM_SEED_MODULUS
-
-
-def tune_candidates(tune: TuneSpec) -> list[tuple[str, dict]]:
-    """(name, {gain: value}) of every candidate; ``base`` (the variant's own gains) first."""
-    if tune.method == "grid":
-        names = list(tune.gains)
-        points = itertools.product(*(tune.gains[k].grid_values() for k in names))
-        rows = [dict(zip(names, p)) for p in points]
-    else:
-        # a random or Latin-hypercube search draws grid values like choices
-        dists = {k: (Dist("choice", d.args) if d.kind == "grid" else d) for k, d in tune.gains.items()}
-        rows = unit_samples(dists, tune.candidates, tune.method, tune.seed)
-    width = len(str(len(rows)))
-    out = [("base", {})] if tune.include_base else []
-    return out + [(f"c{i:0{width}d}", row) for i, row in enumerate(rows)]
-
-
-# --- the flights --------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Flight:
-    """Everything one flight needs, picklable; built in the driver, flown on a worker."""
-
-    variant: str
-    sample: int
-    sim_seed: int
-    inputs: dict
-    ctrl: dict
-    sim: dict
-    wind_options: dict
-    initial_offset: tuple | None
-    trajectory: str
-    trajectory_options: dict
-    duration: float | None
-    control_rate_hz: float | None
-    start: str
-    controller: str = "ndo"
-    px4_gains: str = "tuned"
-
-    @property
-    def key(self) -> str:
-        return f"{self.variant}/{self.sample}"
-
-
-def _direction(inputs: dict) -> tuple[float, float, float]:
-    az = math.radians(float(inputs.get("wind_toward_deg", 0.0)))
-    el = math.radians(float(inputs.get("wind_elevation_deg", 0.0)))
-    return (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
-
-
-def wind_options(model: str, inputs: dict) -> dict:
-    """make_wind options of ``model`` from the sample's wind inputs (inputs a model does not use
-    are ignored; a model's own defaults fill what the spec does not give)."""
-    options: dict = {}
-    speed = inputs.get("wind_speed")
-    has_direction = "wind_toward_deg" in inputs or "wind_elevation_deg" in inputs
-    d = _direction(inputs)
-    if model == "constant":
-        if speed is not None or has_direction:
-            s = 5.0 if speed is None else float(speed)
-            options["vector"] = tuple(s * c for c in d)
-    elif model == "dryden":
-        if speed is not None or has_direction:
-            s = 0.0 if speed is None else float(speed)
-            options["mean_wind"] = tuple(s * c for c in d)
-            options["airspeed"] = max(s, DRYDEN_MIN_AIRSPEED_MPS)
-        if "turbulence" in inputs:
-            options["intensity"] = inputs["turbulence"]
-        if "turbulence_altitude_m" in inputs:
-            options["altitude"] = float(inputs["turbulence_altitude_m"])
-    elif model == "gust":
-        if speed is not None:
-            options["peak"] = float(speed)
-        if has_direction:
-            options["direction"] = d
-        for name, option in (("gust_start_s", "first_start"), ("gust_period_s", "period"),
-                             ("gust_length_s", "duration")):
-            if name in inputs:
-                options[option] = float(inputs[name])
-    elif model == "paper":
-        if speed is not None:
-            options["amplitude"] = float(speed)
-    return options
-
-
-def sample_sim(spec: CampaignSpec, inputs: dict, sample: int) -> tuple[dict, dict, tuple | None]:
-    """(sim parameters, wind options, initial offset) of one sample."""
-    sim = dict(spec.sim)
-    for k, v in inputs.items():
-        if k.startswith("SIM_"):
-            sim[k] = v
-    if "mass_factor" in inputs:
-        sim["SIM_MASS"] = sim["SIM_MASS"] * float(inputs["mass_factor"])
-    if "inertia_factor" in inputs:
-        for k in ("SIM_IXX", "SIM_IYY", "SIM_IZZ"):
-            sim[k] = sim[k] * float(inputs["inertia_factor"])
-    if "drag_factor" in inputs:
-        sim["SIM_DRAG_C"] = sim["SIM_DRAG_C"] * float(inputs["drag_factor"])
-    if "wind_model" in inputs:
-        sim["SIM_WIND"] = WIND_CODES[inputs["wind_model"]]
-    sim["SIM_SEED"] = sim_seed(spec.seed, sample)
-    model = WIND_MODELS[int(sim["SIM_WIND"])]
-    offset_keys = ("offset_x_m", "offset_y_m", "offset_z_m")
-    offset = (tuple(float(inputs.get(k, 0.0)) for k in offset_keys)
-              if any(k in inputs for k in offset_keys) else None)
-    return sim, wind_options(model, inputs), offset
-
-
-def plan(spec: CampaignSpec, tune: bool = False) -> tuple[list[Flight], dict]:
-    """Every flight of the campaign (variants x samples, or tuning candidates x samples), each
-    checked (parameters against their declarations, wind options against the model), and
-    ``{variant: {gain: value}}`` of the tuning candidates (empty without ``tune``)."""
-    if tune:
-        if spec.tune is None:
-            raise SpecError(f"{spec.path}: --tune needs a [tune] table")
-        base = spec.variants[spec.tune.variant]
-        candidates = tune_candidates(spec.tune)
-        controllers = {}
-        for cname, gains in candidates:
-            param_set = default_params()
-            try:
-                param_set.update({**base.ctrl, **gains})
-            except ParamError as e:
-                raise SpecError(f"{spec.path}: tune.gains: candidate {cname}: {e}") from None
-            controllers[cname] = (param_set.as_dict(), base.controller, base.px4_gains)
-        gains_by_variant = {cname: gains or {k: base.ctrl[k] for k in spec.tune.gains}
-                            for cname, gains in candidates}
-        n = spec.tune.samples
-    else:
-        controllers = {name: (v.ctrl, v.controller, v.px4_gains) for name, v in spec.variants.items()}
-        gains_by_variant = {}
-        n = spec.samples
-    rows = unit_samples(spec.inputs, n, spec.method, spec.seed)
-    samples = []
-    checker = default_sim_params()
-    for i, inputs in enumerate(rows):
-        sim, options, offset = sample_sim(spec, inputs, i)
-        try:
-            checker.update(sim)
-        except ParamError as e:
-            raise SpecError(f"{spec.path}: inputs: sample {i} ({_brief(inputs)}) gives {e}") from None
-        try:
-            make_wind(WIND_MODELS[int(sim["SIM_WIND"])], 0, **options)
-        except ValueError as e:
-            raise SpecError(f"{spec.path}: inputs: sample {i} ({_brief(inputs)}): wind: {e}") from None
-        samples.append((i, inputs, sim, options, offset))
-    flights = [Flight(variant=vname, sample=i, sim_seed=int(sim["SIM_SEED"]), inputs=inputs,
-                      ctrl=ctrl, sim=sim, wind_options=options, initial_offset=offset,
-                      trajectory=spec.trajectory, trajectory_options=spec.trajectory_options,
-                      duration=spec.duration, control_rate_hz=spec.control_rate_hz,
-                      start=spec.start, controller=kind, px4_gains=px4_gains)
-               for vname, (ctrl, kind, px4_gains) in controllers.items()
-               for i, inputs, sim, options, offset in samples]
-    return flights, gains_by_variant
-
-
-def _brief(inputs: dict) -> str:
-    return ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}" for k, v in inputs.items())

@@ -87,9 +87,9 @@ def _derivative(state, sums: RotorSums, wind_world, vehicle: VehicleParams, acce
     if slope is None:
         px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = state
     else:  # the stage's state, formed here as s + h k (the same arithmetic as a list of them)
-        s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = state
-        k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12 = slope
-        px, py, pz, vx, vy, vz = s0 + h * k0, s1 + h * k1, s2 + h * k2, s3 + h * k3, s4 + h * k4, s5 + h * k5
+        _, _, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = state
+        _, _, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12 = slope
+        pz, vx, vy, vz = s2 + h * k2, s3 + h * k3, s4 + h * k4, s5 + h * k5  # x, y do not enter
         qw, qx, qy, qz = s6 + h * k6, s7 + h * k7, s8 + h * k8, s9 + h * k9
         wx, wy, wz = s10 + h * k10, s11 + h * k11, s12 + h * k12
     # R = quat_to_matrix(q), inline
