@@ -8,10 +8,15 @@ disturbance-observer controller, lands, disarms and prints a summary.
   flightctl --udp 14550 --with-sim           ... starting the bundled sim_bridge first
   flightctl --udp 14550 --with-sim --lockstep -- --wind dryden --seed 3
 
-exit status: 0 mission completed, landed or disarmed on command; 2 bad option or parameter file;
-3 vehicle lost (no state for FS_LOST_T, the simulator exited, the link closed); 4 the bundled
-sim_bridge failed; 5 the flight was ended by a failsafe; 128+N stopped by signal N (130 SIGINT,
-143 SIGTERM) after FS_TERM_ACT's action.
+A mission that ends on the ground lands and disarms (the land detector says when); one that ends
+in the air holds at its last point (--then hold, PX4's way) or lands (--then land); a --duration
+limit ends with a landing.  SIGINT/SIGTERM in the air lands first (FS_TERM_ACT).
+
+exit status: 0 mission completed (flown within the FLT_ limits, landed, disarmed), landed or
+disarmed on command; 2 bad option, parameter file or mission; 3 vehicle lost (no state for
+FS_LOST_T, the simulator exited, the link closed); 4 the bundled sim_bridge failed; 5 the flight
+was ended by a failsafe; 6 the mission was flown beyond the FLT_ limits (error, saturation);
+128+N stopped by signal N (130 SIGINT, 143 SIGTERM) after FS_TERM_ACT's action.
 """
 from __future__ import annotations
 
@@ -21,13 +26,18 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from pathlib import Path
 
+from flightctl import cli_args
+from flightctl.cli_args import UsageError
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
 
 LOCKSTEP_RATE_HZ = 250.0  # PX4's rate on this link; k1 dt = 0.8 <= 1.2 with the paper's k1
+START_RELATIVE = ("hover", "step")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,48 +46,73 @@ def build_parser() -> argparse.ArgumentParser:
                                      f"  flightctl {k:<9} {v}\n" for k, v in SUBCOMMANDS.items()),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     where = ap.add_mutually_exclusive_group()
-    where.add_argument("--udp", type=int, metavar="PORT", help="vehicle at UDP 127.0.0.1:PORT (default 14550)")
-    where.add_argument("--tcp", metavar="HOST:PORT", help="vehicle as a TCP server (PX4 arrangement, e.g. 127.0.0.1:4560)")
-    ap.add_argument("--with-sim", action="store_true", help="start the bundled sim_bridge on that port and stop it at the end")
+    where.add_argument("--udp", type=cli_args.port, metavar="PORT", help="vehicle at UDP 127.0.0.1:PORT (default 14550)")
+    where.add_argument("--tcp", type=cli_args.host_port, metavar="HOST:PORT",
+                       help="vehicle as a TCP server (PX4 arrangement, e.g. 127.0.0.1:4560)")
+    ap.add_argument("--with-sim", action="store_true", help="start the bundled sim_bridge on that port, where the mission starts, and stop it at the end")
     ap.add_argument("--sim-params", metavar="FILE", help="sim_bridge's parameter file (with --with-sim)")
     ap.add_argument("--lockstep", action="store_true", help="lockstep with the simulator (deterministic, faster than real time)")
-    ap.add_argument("--rate", type=float, metavar="HZ", help=f"sensor/control rate (default {LOCKSTEP_RATE_HZ:g} in lockstep, LOOP_RATE_HZ otherwise)")
+    ap.add_argument("--rate", type=cli_args.positive, metavar="HZ",
+                    help=f"sensor/control rate (default {LOCKSTEP_RATE_HZ:g} in lockstep, LOOP_RATE_HZ otherwise)")
     ap.add_argument("--params", metavar="FILE", help="flightctl parameter file (.params, QGC format)")
     ap.add_argument("--mission", default="paper", help="paper (default); hover (hold where the vehicle is found, 10 s or --duration); step (1 m north from there); or a waypoint .csv / QGC .plan file")
-    ap.add_argument("--duration", type=float, metavar="S", help="fly only the first S seconds of the mission (passed to --with-sim)")
+    ap.add_argument("--then", choices=("hold", "land"), default="hold",
+                    help="when a mission ends in the air: hold at its last point (default, as PX4) or land")
+    ap.add_argument("--duration", type=cli_args.positive, metavar="S", help="fly only the first S seconds of the mission, then land")
     ap.add_argument("--frame", choices=("plus", "x"), help="rotor geometry and wire order (default: MOT_FRAME)")
-    ap.add_argument("--gcs", type=int, default=14551, metavar="PORT", help="ground-station UDP port (default 14551, 0 = off)")
+    ap.add_argument("--gcs", type=cli_args.port_or_zero, default=14551, metavar="PORT", help="ground-station UDP port (default 14551, 0 = off)")
     ap.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address the ground-station port binds (default 127.0.0.1)")
     ap.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing on the ground-station port (and, with --with-sim,"
                     " the simulator link): 32 bytes or 64 hex digits, readable by the owner only")
     ap.add_argument("--sign-vehicle-link", action="store_true", help="with --signing-key, sign the link to an external simulator too")
     ap.add_argument("--no-auto-arm", action="store_true", help="ground start: wait for a ground station to arm and take off")
-    ap.add_argument("--log", metavar="DIR", help="write .tlog files and the controller's signals (CSV) here")
+    ap.add_argument("--log", metavar="DIR", help="write .tlog files and the controller's signals (CSV) into this new (or empty) directory")
     ap.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
     ap.add_argument("sim_args", nargs=argparse.REMAINDER, help="after --: options passed to sim_bridge")
     return ap
 
 
-def _start_sim(args, rate: float) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "sim_bridge.cli"]
-    cmd += ["--udp", str(args.udp)] if args.udp is not None else ["--tcp", args.tcp.rsplit(":", 1)[1]]
-    cmd += ["--rate", f"{rate:g}"]
-    if args.lockstep:
-        cmd.append("--lockstep")
-    if args.sim_params:
-        cmd += ["--params", args.sim_params]
-    if args.frame:
-        cmd += ["--frame", args.frame]
-    if args.quiet:
-        cmd.append("--quiet")
-    if args.signing_key:
-        cmd += ["--signing-key", args.signing_key]
-    if args.duration:
-        cmd += ["--duration", f"{args.duration:g}"]
-    extra = [a for a in args.sim_args if a != "--"]
-    cmd += extra
-    return subprocess.Popen(cmd, start_new_session=True)
+class BundledSim:
+    """The bundled sim_bridge, started where the mission starts; its stderr is relayed line by
+    line (the last lines are kept: a failed start is reported with sim_bridge's own message)."""
+
+    def __init__(self, args, rate: float):
+        cmd = [sys.executable, "-m", "sim_bridge.cli"]
+        cmd += ["--udp", str(args.udp)] if args.udp is not None else ["--tcp", str(args.tcp[1])]
+        cmd += ["--rate", f"{rate:g}", "--duration", "0"]  # flightctl ends the simulation
+        if args.mission.lower() != "paper":  # the vehicle starts where the mission starts
+            start = args.mission if args.mission.lower() not in START_RELATIVE else "hover"
+            cmd += ["--start-mission", str(Path(start).resolve()) if start.lower().endswith((".csv", ".plan")) else start]
+        if args.lockstep:
+            cmd.append("--lockstep")
+        if args.sim_params:
+            cmd += ["--params", args.sim_params]
+        if args.frame:
+            cmd += ["--frame", args.frame]
+        if args.quiet:
+            cmd.append("--quiet")
+        if args.signing_key:
+            cmd += ["--signing-key", args.signing_key]
+        cmd += [a for a in args.sim_args if a != "--"]
+        self.proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True, bufsize=1)
+        self.last_lines: deque[str] = deque(maxlen=5)
+        self._relay = threading.Thread(target=self._relay_stderr, daemon=True)
+        self._relay.start()
+
+    def _relay_stderr(self) -> None:
+        for line in self.proc.stderr:
+            self.last_lines.append(line.rstrip())
+            sys.stderr.write(line)
+            sys.stderr.flush()
+
+    def failure(self) -> str | None:
+        """None while it runs; else what it said when it exited."""
+        if self.proc.poll() is None:
+            return None
+        self._relay.join(timeout=1.0)
+        said = next((line for line in reversed(self.last_lines) if line.strip()), "")
+        return f"sim_bridge exited with status {self.proc.returncode}" + (f": {said}" if said else "")
 
 
 def _stop(proc: subprocess.Popen, grace: float) -> int | None:
@@ -101,7 +136,8 @@ def _stop(proc: subprocess.Popen, grace: float) -> int | None:
     return proc.wait()
 
 
-EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "vehicle_lost": 3, "link_closed": 3}
+EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "vehicle_lost": 3, "link_closed": 3,
+               "out_of_limits": 6}
 
 
 def exit_status(summary: dict, signum: int | None) -> int:
@@ -110,20 +146,28 @@ def exit_status(summary: dict, signum: int | None) -> int:
     return EXIT_STATUS.get(summary["end"], 5)
 
 
+def _figure(value, fmt: str, unit: str = "") -> str:
+    return "n/a (no mission step)" if value is None else f"{value:{fmt}}{unit}"
+
+
 def print_summary(summary: dict) -> None:
     loop = summary["loop"]
     lat = loop["latency_us"]
-    rows = [("position RMSE [m]", f"{summary['rmse_position']:.5f}"),
-            ("xi RMSE", f"{summary['rmse_xi']:.3e}"),
+    rows = [("position RMSE [m]", _figure(summary["rmse_position"], ".5f")),
+            ("xi RMSE", _figure(summary["rmse_xi"], ".3e")),
+            ("largest error [m]", _figure(summary["max_position_error"], ".4f")),
             ("flight time [s]", f"{summary['duration_s']:.3f}"),
-            ("control steps", str(summary["steps"])),
+            ("control steps", f"{summary['steps']} ({summary['scored_steps']} of the mission, scored)"),
             ("state source", str(summary["state_source"])),
-            ("saturated steps", f"{100 * summary['saturation_fraction']:.3f} %"),
+            ("saturated steps", _figure(None if summary["saturation_fraction"] is None
+                                        else 100 * summary["saturation_fraction"], ".3f", " %")),
             ("loop rate [Hz]", "-" if loop["rate_hz"] is None else f"{loop['rate_hz']:.1f}"),
             ("latency p50/p99/max [us]", "-" if lat["p50"] is None else f"{lat['p50']:.0f} / {lat['p99']:.0f} / {lat['max']:.0f}"),
             ("missed deadlines", "lockstep" if loop["missed_deadlines"] is None else str(loop["missed_deadlines"])),
             ("dropped packets", ", ".join(f"{k} {v}" for k, v in summary["dropped_packets"].items() if v) or "none"),
             ("rejected samples", ", ".join(f"{k} {v}" for k, v in summary["rejected_samples"].items() if v) or "none"),
+            ("modes", " -> ".join([summary["mode_history"][0][0]] + [h[1] for h in summary["mode_history"]])
+             if summary["mode_history"] else summary["mode"]),
             ("ended", f"{summary['end']} in mode {summary['mode']}")]
     if summary["gcs"] is not None:
         g = summary["gcs"]
@@ -142,77 +186,105 @@ def _signing_key(args):
     return load_signing_key(args.signing_key)
 
 
-def fly(args) -> int:
+def prepare_flight(args):
+    """Everything a flight needs that a user can get wrong, checked before anything starts:
+    (params, mission, rate, signing key).  UsageError / ParamError / ValueError / OSError name
+    the input."""
     from flightctl.control.quad import translational_divider
-    from flightctl.link import LinkError, MavLink
-    from flightctl.loop import FlightLoop, LoopOptions
     from flightctl.missions import AtStart, Truncated
-    from flightctl.trajectory import make_trajectory
-    from flightctl.vehicle_io import MavlinkVehicle
+    from flightctl.modes import parameter_problems
+    from flightctl.trajectory import Envelope, check_envelope, make_trajectory
 
+    if args.summary_json:
+        cli_args.check_output_file("--summary-json", args.summary_json)
+    if args.log:
+        cli_args.check_output_dir("--log", args.log, fresh=True)
+    if args.sim_params and not args.with_sim:
+        raise UsageError("--sim-params needs --with-sim (it is the bundled sim_bridge's file)")
     params = default_params()
-    try:
-        if args.params:
-            params.load(args.params)
-        if args.frame:
-            params.set("MOT_FRAME", ("plus", "x").index(args.frame))
-        if args.mission in ("hover", "step"):
-            mission = AtStart(args.mission, args.duration) if args.duration else AtStart(args.mission)
-        else:
-            mission = make_trajectory(args.mission)
-        if args.duration is not None:
-            if not args.duration > 0:
-                raise ValueError(f"--duration must be > 0, not {args.duration}")
-            mission = Truncated(mission, args.duration)
-        key = _signing_key(args)
-    except (ParamError, ValueError, OSError, LinkError) as exc:
-        print(f"flightctl: {exc}", file=sys.stderr)
-        return 2
+    if args.params:
+        cli_args.check_input_file("--params", args.params)
+        params.load(args.params, compid=1)
+    if args.frame:
+        params.set("MOT_FRAME", ("plus", "x").index(args.frame))
+    if args.mission.lower() in START_RELATIVE:
+        mission = AtStart(args.mission.lower(), args.duration) if args.duration else AtStart(args.mission.lower())
+    else:
+        if args.mission.lower().endswith((".csv", ".plan")):
+            cli_args.check_input_file("--mission", args.mission)
+        mission = make_trajectory(args.mission)
+        try:
+            check_envelope(mission, Envelope.from_params(params))
+        except ValueError as exc:
+            raise UsageError(f"--mission {args.mission}: {exc}") from None
+    if args.duration is not None:
+        mission = Truncated(mission, args.duration)
     rate = args.rate or (LOCKSTEP_RATE_HZ if args.lockstep else float(params["LOOP_RATE_HZ"]))
     try:  # the rate flown is the rate the controller is told, and the one a ground station reads
         params.set("LOOP_RATE_HZ", rate)
         translational_divider(rate, params["TRN_RATE_HZ"])
     except (ParamError, ValueError) as exc:
-        print(f"flightctl: control rate {rate:g} Hz: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"control rate {rate:g} Hz: {exc}") from None
+    problems = parameter_problems(params.as_dict(), rate)
+    if problems:
+        raise UsageError("parameters refused by the preflight checks: " + "; ".join(problems))
     if args.udp is None and args.tcp is None:
         args.udp = 14550
-    sim = _start_sim(args, rate) if args.with_sim else None
+    if args.gcs and args.udp is not None and args.gcs == args.udp:
+        raise UsageError(f"--gcs {args.gcs}: the ground-station port cannot be the vehicle's --udp port")
+    return params, mission, rate, _signing_key(args)
+
+
+def fly(args) -> int:
+    from flightctl.link import LinkError, MavLink
+    from flightctl.loop import FlightLoop, LoopOptions
+    from flightctl.vehicle_io import MavlinkVehicle
+
+    try:
+        params, mission, rate, key = prepare_flight(args)
+    except (ParamError, ValueError, OSError, LinkError) as exc:
+        print(f"flightctl: {exc}", file=sys.stderr)
+        return 2
+    gcs_link = None
+    if args.gcs:  # our own port: a bad --bind or a taken port is a usage error, before any flight
+        try:
+            gcs_link = MavLink.udp_server(args.gcs, args.bind, source_system=1, source_component=1)
+        except (LinkError, OSError) as exc:
+            print(f"flightctl: --gcs {args.gcs} --bind {args.bind}: {exc}", file=sys.stderr)
+            return 2
+    sim = BundledSim(args, rate) if args.with_sim else None
     link = gcs = log = loop = None
     signals = []
     summary = None
     try:
         if args.tcp:
-            host, port = args.tcp.rsplit(":", 1)
+            host, port = args.tcp
             deadline = time.monotonic() + 10.0
             while True:  # the simulator (TCP server) may still be starting
                 try:
-                    link = MavLink.tcp_client(host, int(port), timeout=2.0, expected_sysid=1,
+                    link = MavLink.tcp_client(host, port, timeout=2.0, expected_sysid=1,
                                               source_system=1, source_component=1)
                     break
                 except LinkError:
-                    if time.monotonic() > deadline or (sim is not None and sim.poll() is not None):
+                    if time.monotonic() > deadline or (sim is not None and sim.failure()):
                         raise
                     time.sleep(0.1)
         else:
             link = MavLink.udp_client("127.0.0.1", args.udp, expected_sysid=1, source_system=1, source_component=1)
         if key is not None and (args.with_sim or args.sign_vehicle_link):
             link.enable_signing(key, link_id=1)
-        if args.gcs:
+        if gcs_link is not None:
             from flightctl.gcs import GroundStation
-            gcs_link = MavLink.udp_server(args.gcs, args.bind, source_system=1, source_component=1)
             if key is not None:
                 gcs_link.enable_signing(key, link_id=0)
             gcs = GroundStation(gcs_link, params)
         if args.log:
             from flightctl.flight_log import FlightLog
             log = FlightLog(args.log, {"vehicle": link, "gcs": gcs.link if gcs else None})
-        alive = None
-        if sim is not None:
-            alive = lambda: None if sim.poll() is None else f"sim_bridge exited with status {sim.returncode}: vehicle lost"  # noqa: E731
+        alive = sim.failure if sim is not None else None
         loop = FlightLoop(MavlinkVehicle(link, args.lockstep, alive), params.as_dict(), mission,
                           LoopOptions(lockstep=args.lockstep, rate_hz=rate, quiet=args.quiet,
-                                      auto_arm=not args.no_auto_arm), gcs=gcs, log=log)
+                                      auto_arm=not args.no_auto_arm, then=args.then), gcs=gcs, log=log)
 
         def on_signal(signum, frame):  # only a flag: the loop acts on it at its next iteration
             signals.append(signum)
@@ -221,29 +293,32 @@ def fly(args) -> int:
             signal.signal(sig, on_signal)
         summary = loop.run()
     except LinkError as exc:
-        print(f"flightctl: {exc}", file=sys.stderr)
-        return 3
+        failed = sim.failure() if sim is not None else None
+        print(f"flightctl: {failed or exc}", file=sys.stderr)
+        return 4 if failed else 3
     except KeyboardInterrupt:  # a SIGINT before the loop took the signals over
         print("flightctl: interrupted", file=sys.stderr)
         return 130
     finally:
         if log is not None:
             log.close()
-        for l in (link, gcs.link if gcs else None):
+        for l in (link, gcs_link):
             if l is not None:
                 l.close()
-        grace = 2.0 if summary is not None and summary["end"] in ("completed", "landed") else 0.5
-        sim_status = _stop(sim, grace) if sim is not None else None
+        sim_failed = sim.failure() if sim is not None else None  # before we stop it ourselves
+        if sim is not None:
+            _stop(sim.proc, 0.0)  # it runs until we end it (--duration 0): SIGTERM, it prints its summary
     print_summary(summary)
     if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(summary, indent=2))
+        cli_args.write_text_atomically(args.summary_json, json.dumps(summary, indent=2))
     status = exit_status(summary, signals[0] if signals else None)
-    if summary["end"] != "completed":
-        print(f"flightctl: flight ended: {summary['end']}" + (f" ({summary['end_message']})" if summary["end_message"] else "")
-              + f"; exit status {status}", file=sys.stderr)
-    if status == 0 and sim_status not in (None, 0):
-        print(f"flightctl: sim_bridge exited with status {sim_status}", file=sys.stderr)
+    if sim_failed and summary["end"] not in ("completed", "landed", "disarmed", "out_of_limits"):
+        print(f"flightctl: {sim_failed}; exit status 4", file=sys.stderr)
         return 4
+    if summary["end"] != "completed":
+        why = summary["end_message"] or "; ".join(summary.get("limit_problems") or [])
+        print(f"flightctl: flight ended: {summary['end']}" + (f" ({why})" if why else "")
+              + f"; exit status {status}", file=sys.stderr)
     return status
 
 
@@ -257,7 +332,14 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "params":
         from flightctl.params_cli import main as params_main
-        return params_main(argv[1:], prog="flightctl params", factory=default_params, compid=1)
+        from flightctl.modes import parameter_problems
+
+        def preflight(values):  # at the rate flightctl flies in real time and in lockstep
+            found = []
+            for rate in dict.fromkeys((float(values["LOOP_RATE_HZ"]), LOCKSTEP_RATE_HZ)):
+                found += [f"at {rate:g} Hz: {p}" for p in parameter_problems({**values, "LOOP_RATE_HZ": rate}, rate)]
+            return found
+        return params_main(argv[1:], prog="flightctl params", factory=default_params, compid=1, preflight=preflight)
     if argv and argv[0] == "campaign":
         # campaigns fly the simulator in process; flightctl never imports the true plant, so it
         # hands over to sim_bridge's campaign runner as a separate program (as --with-sim does)

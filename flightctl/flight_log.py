@@ -17,7 +17,7 @@ CSV_COLUMNS = (
     + [f"{name}_{c}" for name in ("xi", "xi_des") + INNER_SIGNALS for c in ("z", "phi", "theta", "psi")]
     + ["w_norm"]
     + [f"{name}_{a}" for name in TRN_SIGNALS for a in ("x", "y")]
-    + ["trn_w_norm", "t1", "t2", "t3", "t4", "u1", "u2", "u3", "u4", "saturated", "latency_us"])
+    + ["trn_w_norm", "t1", "t2", "t3", "t4", "u1", "u2", "u3", "u4", "saturated", "latency_us", "mode"])
 NAN4, NAN2 = ("nan",) * 4, ("nan",) * 2
 
 
@@ -33,7 +33,7 @@ class FlightLog:
         self._csv = csv.writer(self._csv_file)
         self._csv.writerow(CSV_COLUMNS)
 
-    def write_step(self, t, sample, out, controller, commands, latency_us) -> None:
+    def write_step(self, t, sample, out, controller, commands, latency_us, mode) -> None:
         """One row: the state, the references and the controller's status() (NaN for a part the
         controller does not have: no NN + DO in the PID baseline, no translational loop with TRN_EN 0)."""
         status = controller.status()
@@ -52,7 +52,7 @@ class FlightLog:
         self._csv.writerow([
             f"{t:.6f}", sample.time_usec, *p, *out.reference.position, *out.xi,
             *out.attitude_reference.xi, *inner, *outer,
-            *out.thrusts, *commands, int(out.saturated), f"{latency_us:.1f}"])
+            *out.thrusts, *commands, int(out.saturated), f"{latency_us:.1f}", str(mode)])
 
     def note(self, text: str) -> None:
         with open(self.directory / "events.txt", "a") as f:

@@ -30,13 +30,11 @@ from typing import Callable, Optional
 from flightctl import frames, messages
 from flightctl.gcs_port import SERVICE_PERIOD_S, GcsPort
 from flightctl.link import mavlink
-from flightctl.modes import AIRBORNE_HEIGHT_M
+from flightctl.modes import Mode, requested_mode
 from flightctl.param_decls import CHANNEL_NAMES
 from flightctl.rotations import euler_to_quat
 
 FORCE_ARM_DISARM = 21196       # MAV_CMD_COMPONENT_ARM_DISARM param2 magic: force
-NEAR_GROUND_M = 1.0            # below this, a climbing reference is a takeoff, a sinking one a landing
-CLIMB_EPS_MPS = 0.1            # reference vertical speed that counts as climbing or sinking
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV  # 0.1.0 dev
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
@@ -92,17 +90,15 @@ class _Stream:
     next_s: float = 0.0
 
 
-def landed_state(armed: bool, height_m: float, climb_ref_mps: float) -> int:
-    """MAV_LANDED_STATE from the height above the local origin (up, m), the armed state and the
-    reference's vertical speed (up, m/s): armed near the ground, a climbing reference is a takeoff
-    and a sinking one a landing; at or below the loop's airborne height the vehicle is on the ground."""
-    if armed and height_m < NEAR_GROUND_M:
-        if climb_ref_mps > CLIMB_EPS_MPS:
-            return mavlink.MAV_LANDED_STATE_TAKEOFF
-        if climb_ref_mps < -CLIMB_EPS_MPS and height_m > AIRBORNE_HEIGHT_M:
-            return mavlink.MAV_LANDED_STATE_LANDING
-    if height_m <= AIRBORNE_HEIGHT_M:
+def landed_state(armed: bool, landed: bool, mode) -> int:
+    """MAV_LANDED_STATE from the land detector and the flight mode (as PX4's commander reports it):
+    on the ground when disarmed or landed; taking off in TAKEOFF; landing in LAND and FAILSAFE."""
+    if not armed or landed:
         return mavlink.MAV_LANDED_STATE_ON_GROUND
+    if mode is Mode.TAKEOFF:
+        return mavlink.MAV_LANDED_STATE_TAKEOFF
+    if mode in (Mode.LAND, Mode.FAILSAFE):
+        return mavlink.MAV_LANDED_STATE_LANDING
     return mavlink.MAV_LANDED_STATE_IN_AIR
 
 
@@ -211,6 +207,12 @@ class GroundStation(GcsPort):
             if p[0] in (0.0, 1.0):
                 return self._request(loop, "hold" if p[0] == 0.0 else "mission_start")
             return mavlink.MAV_RESULT_DENIED, f"pause/continue: param1 {p[0]:g} is neither 0 nor 1", []
+        if command == mavlink.MAV_CMD_DO_SET_MODE:  # PX4's: param2 main mode, param3 sub mode
+            wanted = requested_mode(p[1], p[2]) if all(math.isfinite(v) for v in p[1:3]) else None
+            if wanted is None:
+                return mavlink.MAV_RESULT_UNSUPPORTED, f"set mode: main {p[1]:g} sub {p[2]:g} is not one of " \
+                    "AUTO.LOITER (hold), AUTO.MISSION, AUTO.LAND, AUTO.TAKEOFF", []
+            return self._request(loop, wanted)
         if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             return self._request_message(p[0], loop)
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -299,15 +301,10 @@ class GroundStation(GcsPort):
         return (self._elapsed_us(loop) // 1000) & 0xFFFFFFFF
 
     def _build_heartbeat(self, loop) -> list:
-        """custom_mode: the index of the flight mode in flightctl.modes.Mode; CRITICAL in failsafe."""
-        armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if loop.armed else 0
-        status = mavlink.MAV_STATE_ACTIVE if loop.armed else mavlink.MAV_STATE_STANDBY
+        """PX4's custom-mode encoding of the flight mode; CRITICAL in failsafe (messages.heartbeat_fields)."""
         modes = getattr(loop, "modes", None)
-        custom = 0 if modes is None else modes.mode.code
-        if modes is not None and modes.in_failsafe:
-            status = mavlink.MAV_STATE_CRITICAL
-        return [self.link.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
-                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | armed, custom, status)]
+        mode = Mode.DISARMED if modes is None else modes.mode
+        return [self.link.mav.heartbeat_encode(*messages.heartbeat_fields(mode, loop.armed))]
 
     def _build_sys_status(self, loop) -> list:
         """Control functions present; enabled while armed; unhealthy if the estimates went
@@ -343,9 +340,8 @@ class GroundStation(GcsPort):
     def _build_extended_sys_state(self, loop) -> list:
         if loop.last_sample is None:
             state = mavlink.MAV_LANDED_STATE_UNDEFINED
-        else:  # NWU: index 2 is up
-            climb = loop.last_output.reference.velocity[2] if loop.last_output is not None else 0.0
-            state = landed_state(loop.armed, loop.last_sample.measurement.position[2], climb)
+        else:
+            state = landed_state(loop.armed, loop.land.state.landed, loop.modes.mode)
         return [self.link.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, state)]
 
     def _build_home_position(self, loop) -> list:
@@ -357,8 +353,10 @@ class GroundStation(GcsPort):
 
     def _build_position_target_local_ned(self, loop) -> list:
         position, velocity, acceleration = messages.target_fields(loop.last_output.reference)
+        landing = getattr(loop, "modes", None) is not None and loop.modes.mode is Mode.LAND
         return [self.link.mav.position_target_local_ned_encode(
-            self._time_ms(loop), mavlink.MAV_FRAME_LOCAL_NED, messages.TARGET_TYPE_MASK_PVA,
+            self._time_ms(loop), mavlink.MAV_FRAME_LOCAL_NED,
+            messages.TARGET_TYPE_MASK_LANDING if landing else messages.TARGET_TYPE_MASK_PVA,
             *position, *velocity, *acceleration, 0.0, 0.0)]
 
     def _build_attitude_target(self, loop) -> list:

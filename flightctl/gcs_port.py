@@ -60,6 +60,8 @@ class ParamService:
     def __init__(self, link, params, say: Callable[[int, str], None], refused: dict):
         self.link, self.params, self._say, self._refused = link, params, say, refused
         self.changes: list[tuple[str, float]] = []
+        # the owner's checks beyond the declaration: validator(name, value) -> why not, or ""
+        self.validator: Callable[[str, float], str] | None = None
         self.list_requests = 0  # every PARAM_REQUEST_LIST admitted (served or a flood)
         self._queue: deque[int] = deque()
 
@@ -114,7 +116,12 @@ class ParamService:
             return
         version = self.params.version
         try:
-            value = self.params.set(name, self.params.from_wire(name, msg.param_value), armed=armed)
+            value = self.params.from_wire(name, msg.param_value)
+            self.params.check(name, value, armed=armed)
+            why = self.validator(name, value) if self.validator is not None else ""
+            if why:
+                raise ParamError(why)
+            value = self.params.set(name, value, armed=armed)
         except ParamError as exc:
             self._refused["param_refused"] += 1
             self.link.send(self.value_msg(self.params.index(name)))
@@ -126,10 +133,9 @@ class ParamService:
 
 
 class GcsPort:
-    """A ground-station port on ``link`` (a ``MavLink.udp_server``) serving ``params``.
-
-    Subclasses implement ``_dispatch(msg, context)`` for what they answer beyond parameters and
-    call :meth:`_poll_admitted` from their service method."""
+    """A ground-station port on ``link`` (a ``MavLink.udp_server``) serving ``params``: the gate
+    (:meth:`admit`), the parameter protocol (:attr:`param_service`), STATUSTEXT and the heartbeat
+    watch.  Subclasses answer what they serve beyond parameters from their own service method."""
 
     def __init__(self, link, params):
         self.link = link
@@ -202,8 +208,6 @@ class GcsPort:
         self._text_id = self._text_id % 65535 + 1
         # all chunks in one datagram: a receiver never sees half a text in one read
         self.link.send_batch(statustext_msgs(self.link.mav, severity, text, self._text_id))
-
-    _statustext = statustext
 
     def counters(self) -> dict:
         """Everything counted, for summaries: link drops, the gate, refusals, list requests."""

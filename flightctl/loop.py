@@ -39,10 +39,13 @@ from typing import Callable, Optional
 
 from flightctl.control.quad import QuadController
 from flightctl.guards import SampleGuard, guarded_step, hover_commands
+from flightctl.land_detector import LandDetector
 from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
-from flightctl.missions import TAKEOFF_TIME_S, HoldHere, LandHere, Shifted, prepare, resolve_at_start, takeoff_trajectory
-from flightctl.modes import AIRBORNE_HEIGHT_M, Facts, Mode, ModeMachine, level_and_still, parameter_problems
+from flightctl.missions import (ENDS_ON_GROUND_M, TAKEOFF_TIME_S, HoldHere, LandHere, Shifted, Truncated,
+                                resolve_at_start, takeoff_trajectory)
+from flightctl.modes import (SCORED, Facts, Mode, ModeMachine, is_airborne_start, level_and_still,
+                             parameter_problems)
 
 VEHICLE_WAIT_S = 15.0       # how long to wait for the vehicle at start
 HEARTBEAT_PERIOD_S = 1.0
@@ -62,7 +65,7 @@ class LoopOptions:
     artificial_delay_s: float = 0.0  # test hook: extra compute time per step
     auto_arm: bool = True            # ground start: arm and take off at the first sample
     progress_period_s: float = 5.0   # stderr progress line every this many flight seconds
-    prepare: bool = True             # pay the takeoff climb's one-off cost (scipy) before the first sample
+    then: str = "hold"               # a mission that ends in the air: "hold" at its last point, or "land"
 
 
 def default_controller(params):
@@ -83,6 +86,8 @@ class FlightLoop:
         self.params = dict(params)
         self.params["LOOP_RATE_HZ"] = float(options.rate_hz)
         self.gcs, self.log = gcs, log
+        if gcs is not None and hasattr(gcs, "param_service"):
+            gcs.param_service.validator = self.param_refusal
         self.observers = ([log] if log is not None else []) + list(observers)
         self.controller_factory = controller_factory or default_controller
         self._clock = transport.clock
@@ -91,14 +96,21 @@ class FlightLoop:
         # the loop's own timing (latency, compute, deadlines): over a link, not in process
         self._timed = not getattr(transport, "synchronous", False)
         self.stats = LoopStats()
-        self.modes = ModeMachine(self._on_mode)
+        self.modes = ModeMachine(self._on_mode, options.then)
         self.guard = SampleGuard(self.params)
+        self.land = LandDetector(self.params)       # landed until the vehicle is seen flying
+        self._landed_since: float | None = 0.0      # loop time since which the detector says landed
+        self._ground_since = 0.0                    # loop time GROUND was entered
+        self._mission_ends_on_ground = self._mission_truncated = False
+        self._last_reference = None
         self.controller = None
         self.trajectory = None            # what the current mode flies (loop time)
         self.t0_usec: int | None = None
         self.last_time_usec: int | None = None
         self.sum_sq_position = self.sum_sq_xi = 0.0
         self.saturated_steps = 0
+        self.scored_steps = 0            # steps of the planned flight (TAKEOFF, MISSION): the RMSE's
+        self.max_position_error = 0.0
         self.numeric_resets = self.commands_clamped = self.failsafe_commands = 0
         self._next_sample_due: float | None = None  # transport clock s (LOOP_SPIN_US)
         self.source = None
@@ -123,8 +135,6 @@ class FlightLoop:
         self._next_progress_t = options.progress_period_s
         self._stop_requests, self._stop_handled, self.stop_signal = 0, 0, None
         self._stop_deadline: float | None = None
-        if options.prepare:  # in real time the first control step must not import scipy
-            prepare()
 
     @property
     def armed(self) -> bool:
@@ -138,10 +148,10 @@ class FlightLoop:
         sample = sample or self.last_sample
         now = self._clock() if now is None else now
         facts = Facts(fresh_limit_s=float(self.params["FS_STATE_T"]))
+        facts.landed = self.land.state.landed
         if sample is not None:
             facts.has_state = True
             facts.state_age_s = now - self._last_state_clock if self._last_state_clock is not None else 0.0
-            facts.on_ground = sample.measurement.position[2] <= AIRBORNE_HEIGHT_M
             if arming:
                 facts.not_level_or_still = level_and_still(sample.measurement, self.params)
         if arming:
@@ -171,8 +181,10 @@ class FlightLoop:
         self._event(f"mode {old} -> {new}: {reason}", SEVERITY.get(new, mavlink.MAV_SEVERITY_NOTICE))
         here = self.last_sample.measurement.position if self.last_sample is not None else (0.0, 0.0, 0.0)
         yaw = self.trajectory.sample(t).yaw if self.trajectory is not None else 0.0
-        if new is Mode.GROUND and self.controller is not None:
-            self.controller.reset()
+        if new is Mode.GROUND:
+            self._ground_since = t
+            if self.controller is not None:
+                self.controller.reset()
         elif new in (Mode.TAKEOFF, Mode.MISSION):
             self._flown = True
             if old is Mode.HOLD:  # resume where the mission was when the hold began
@@ -185,8 +197,13 @@ class FlightLoop:
             self.trajectory = self._mission_trajectory
         elif new is Mode.HOLD:
             self._hold_start = t
+            if self.modes.mission_completed and old is Mode.MISSION and self._last_reference is not None:
+                here = self._last_reference.position  # PX4 loiters at the last waypoint
             self.trajectory = HoldHere(here, yaw)
         elif new is Mode.LAND:
+            # descend where the landing began, on through the ground until the land detector
+            # says landed (the reference below the ground winds the thrust down, as PX4's
+            # velocity setpoint does)
             self.trajectory = LandHere(here, t, yaw=yaw)
             if old is Mode.FAILSAFE and self.controller is not None:
                 self.controller.reset()  # its observer is stale after the gap
@@ -241,12 +258,13 @@ class FlightLoop:
         modes = self.modes
         trajectory = self.trajectory
         reference = trajectory.sample(t)  # the setpoint, once per step, handed in
+        land = self.land
+        flown_mode = modes.mode
         timed = self._timed
         if timed:
             compute_start = time.perf_counter_ns()
         out, commands, flags = guarded_step(self.controller, measurement, reference, dt,
-                                            measurement.position[2] <= AIRBORNE_HEIGHT_M or not modes.flying,
-                                            self.params)
+                                            land.state.maybe_landed or not modes.flying, self.params)
         if self._delay_s:
             end = time.perf_counter() + self._delay_s
             while time.perf_counter() < end:
@@ -257,15 +275,27 @@ class FlightLoop:
                 self._alarm("controller output not finite after a reset: hover thrust" if flags.hover_fallback
                             else "controller state not finite: adaptive parts reset, PID fallback")
             self.commands_clamped += flags.clamped
+        if not modes.flying:
+            commands = ZERO4
+        # the land detector on this step's state and command (PX4 runs it on the thrust setpoint)
+        was_landed = land.state.landed
+        landed = land.update(t, modes.armed, measurement, land.total_thrust(commands), reference.velocity[2]).landed
+        if landed and not was_landed:
+            self._landed_since = t
+        elif not landed:
+            self._landed_since = None
+        self._last_reference = reference
         self._in_step = True
-        modes.on_step(t + dt >= self._takeoff_end, t + dt > trajectory.duration - 1e-9)
+        modes.on_step(t + dt >= self._takeoff_end, t + dt > trajectory.duration - 1e-9, self._mission_ends_on_ground,
+                      self._mission_truncated, (t - self._landed_since) if landed and self._landed_since is not None else 0.0,
+                      t - self._ground_since, self.params)
         self._in_step = False
         if not modes.flying:
             commands = ZERO4
         transport = self.transport
         if timed:
             compute_ns = time.perf_counter_ns() - compute_start
-        transport.send_step(time_usec, reference, commands, modes.armed)
+        transport.send_step(time_usec, reference, commands, modes.armed, modes.mode is Mode.LAND)
         if timed:
             sent_ns = transport.now_ns()
             realtime = transport.realtime
@@ -276,26 +306,32 @@ class FlightLoop:
             sent_ns = received_ns
             self.stats.steps += 1
         p, r = measurement.position, reference.position
-        ex, ey, ez = p[0] - r[0], p[1] - r[1], p[2] - r[2]
-        self.sum_sq_position += ex * ex + ey * ey + ez * ez
-        xi, xi_des = out.xi, out.attitude_reference.xi
-        e0, e1, e2, e3 = xi[0] - xi_des[0], xi[1] - xi_des[1], xi[2] - xi_des[2], xi[3] - xi_des[3]
-        self.sum_sq_xi += e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
-        if out.saturated:
-            self.saturated_steps += 1
+        if flown_mode in SCORED:  # the planned flight: what the summary's figures score
+            ex, ey, ez = p[0] - r[0], p[1] - r[1], p[2] - r[2]
+            sq = ex * ex + ey * ey + ez * ez
+            self.sum_sq_position += sq
+            if sq > self.max_position_error:
+                self.max_position_error = sq
+            xi, xi_des = out.xi, out.attitude_reference.xi
+            e0, e1, e2, e3 = xi[0] - xi_des[0], xi[1] - xi_des[1], xi[2] - xi_des[2], xi[3] - xi_des[3]
+            self.sum_sq_xi += e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
+            self.scored_steps += 1
+            if out.saturated:
+                self.saturated_steps += 1
         self.last_output = out
         if self.observers:
             latency_us = (sent_ns - received_ns) * 1e-3
             for observer in self.observers:
-                observer.write_step(t, sample, out, self.controller, commands, latency_us)
-        if self._flown and modes.mode is Mode.DISARMED and t + dt > self.trajectory.duration - 1e-9:
+                observer.write_step(t, sample, out, self.controller, commands, latency_us, flown_mode)
+        if self._flown and modes.mode is Mode.DISARMED:
             self._finish(self._end_of_flight())
         elif self._stop_deadline is not None and not modes.armed:
             self._finish("signal")  # the sample after motors to zero answered: leave now
         if t >= self._next_progress_t:
             self._next_progress_t += self.options.progress_period_s
             if not self.options.quiet:
-                print(f"flightctl: t = {t:5.1f} s  position error {math.dist(p, r):.3f} m", file=sys.stderr, flush=True)
+                print(f"flightctl: t = {t:5.1f} s  {modes.mode}  position error {math.dist(p, r):.3f} m",
+                      file=sys.stderr, flush=True)
 
     def _start(self, sample) -> None:
         """First sample: an airborne start is armed in flight by design; a ground start arms (with
@@ -304,8 +340,14 @@ class FlightLoop:
         position = sample.measurement.position
         self.mission = resolve_at_start(self.mission, position)
         self.trajectory = self.mission
+        end = self.mission.sample(self.mission.duration).position
+        self._mission_ends_on_ground = end[2] <= ENDS_ON_GROUND_M  # the plan lands: its end is a landing
+        self._mission_truncated = isinstance(self.mission, Truncated)
         self.controller = self.controller_factory(self.params)
-        airborne = position[2] > AIRBORNE_HEIGHT_M
+        airborne = is_airborne_start(sample.measurement)
+        if airborne:
+            self.land.reset(landed=False)
+            self._landed_since = None
         facts = self._facts(sample, arming=True)
         if airborne and facts.param_problems:
             self._event("airborne start with parameter problems: " + "; ".join(facts.param_problems),
@@ -318,14 +360,34 @@ class FlightLoop:
                   file=sys.stderr, flush=True)
 
     def _end_of_flight(self) -> str:
-        """signal, failsafe (a failsafe acted), completed, landed (on command) or disarmed."""
+        """signal, failsafe (a failsafe acted), completed (the mission flown and landed within
+        the FLT_ limits), out_of_limits (flown and landed, beyond them), landed (a landing on
+        command) or disarmed (on command)."""
         if self.stop_signal is not None:
             return "signal"
         history = self.modes.history
         if any(new is Mode.FAILSAFE or "lost" in reason for _, new, reason in history):
             return "failsafe"
         last = history[-1][2] if history else ""
-        return {"mission complete": "completed", "landed": "landed"}.get(last, "disarmed")
+        if last == "landed" and self.modes.mission_completed:
+            return "out_of_limits" if self.limit_problems() else "completed"
+        return "landed" if last == "landed" else "disarmed"
+
+    def limit_problems(self) -> list[str]:
+        """Which FLT_ limit the planned flight passed (its measured error and saturation)."""
+        p, n = self.params, self.scored_steps
+        if not n:
+            return []
+        problems = []
+        rmse, worst = math.sqrt(self.sum_sq_position / n), math.sqrt(self.max_position_error)
+        if worst > p["FLT_ERR_MAX"]:
+            problems.append(f"position error reached {worst:.3f} m > FLT_ERR_MAX {p['FLT_ERR_MAX']:g}")
+        if rmse > p["FLT_RMSE_MAX"]:
+            problems.append(f"position RMSE {rmse:.3f} m > FLT_RMSE_MAX {p['FLT_RMSE_MAX']:g}")
+        if self.saturated_steps / n > p["FLT_SAT_MAX"]:
+            problems.append(f"rotors saturated on {100 * self.saturated_steps / n:.1f} % of the steps > "
+                            f"FLT_SAT_MAX {100 * p['FLT_SAT_MAX']:g} %")
+        return problems
 
     # --- requests from the ground station and from signals ----------------------------------
     def request(self, command: str) -> tuple[bool, str]:
@@ -339,22 +401,54 @@ class FlightLoop:
         self.stop_signal = signal_name
         self._stop_requests += 1
 
+    def param_refusal(self, name: str, value) -> str:
+        """Why a ground station may not set ``name`` to ``value`` now ('' if it may), beyond its
+        declaration: the control rate is the one flown (set by --rate, not over MAVLink); a value
+        that would make the set fail a preflight check it passes now is refused, naming it.
+        Reboot-required parameters (network size and seed, frame) are refused while armed by the
+        registry; while disarmed they are taken and the controller is rebuilt."""
+        if name == "LOOP_RATE_HZ" and float(value) != float(self.options.rate_hz):
+            return (f"LOOP_RATE_HZ: flightctl flies at {self.options.rate_hz:g} Hz, the rate it was started "
+                    f"with (--rate); it cannot change over MAVLink")
+        current = dict(self.params)
+        prospective = {**current, name: value}
+        rate = self.options.rate_hz
+        before = set(parameter_problems(current, rate))
+        new = [p for p in parameter_problems(prospective, rate) if p not in before]
+        return f"{name} {value:g} refused: {new[0]}" if new else ""
+
     def apply_param_changes(self, values: dict) -> None:
-        """The one point where a parameter changed in flight reaches the controller (and the guards)."""
+        """The one point where a parameter changed in flight reaches the controller (and the guards).
+        A change the built controller cannot take (the network's size or seed, the frame) while
+        disarmed rebuilds it (nothing learned is lost that a disarm would not reset anyway)."""
         values = dict(values)
         values["LOOP_RATE_HZ"] = float(self.options.rate_hz)
         self.params = values
         self.guard.params = self.params
-        if self.controller is not None:
+        self.land.apply_params(self.params)
+        if self.controller is None:
+            return
+        try:
             self.controller.apply_params(self.params)
+        except ValueError as exc:
+            if self.modes.armed:  # the registry refuses these while armed: should not happen
+                self._alarm(f"parameter change not applied: {exc}")
+                return
+            self.controller = self.controller_factory(self.params)
+            self._event(f"controller rebuilt with the new parameters ({exc.args[0].split(':')[0]})")
 
     # --- watchdogs ----------------------------------------------------------------------------
     def _watchdogs(self, now: float) -> None:
         p = self.params
         if self._stop_requests > self._stop_handled:
             self._stop_handled = self._stop_requests
-            land = self._stop_handled == 1 and int(p["FS_TERM_ACT"]) == 1
-            self.modes.on_terminate(land, self._facts(now=now), self.stop_signal)
+            if self.modes.mode is Mode.LAND and self._stop_handled > 1:
+                # asked again while landing: leave now, without a last command (never zero in the
+                # air): the vehicle's own command-loss failsafe takes over
+                self._finish("signal", f"{self.stop_signal} again while landing: exit, no further commands")
+                return
+            action = int(p["FS_TERM_ACT"]) if self._stop_handled == 1 else 0  # a second one lands
+            self.modes.on_terminate(self._facts(now=now), self.stop_signal, action)
             if not self.modes.armed:
                 self._stop_deadline = now + STOP_GRACE_S
         if self._stop_deadline is not None and (now > self._stop_deadline or self.t0_usec is None):
@@ -398,20 +492,31 @@ class FlightLoop:
         self._next_failsafe_s = max(self._next_failsafe_s + 1.0 / self.options.rate_hz, now)
         if self.failsafe_reaction_s is None:
             self.failsafe_reaction_s = now - self._last_state_clock
-        fraction = 1.0 if now - self._failsafe_since < p["FS_HOLD_T"] else float(p["FS_DESC_THR"])
+        hold_s = 0.0 if int(p["FS_STATE_ACT"]) == 1 else p["FS_HOLD_T"]  # 1: descend at once
+        fraction = 1.0 if now - self._failsafe_since < hold_s else float(p["FS_DESC_THR"])
         # stamped with the last sample's time: a real-time simulator applies the newest command and
         # takes the next sample's answer after it; a lockstep one, waiting for that answer, ignores it
         self.transport.send_command(self.last_time_usec, hover_commands(p, fraction), self.armed)
         self.failsafe_commands += 1
 
     def _finish(self, end: str, message: str = "") -> None:
+        """The flight is over.  Armed and landed: disarmed.  The vehicle lost for good (FS_LOST_T,
+        the simulator gone): motors to zero, the one cut in the air we allow.  Otherwise armed in
+        the air (the link closed, a repeated signal): no last command."""
         if self.done:
             return
         self.end, self.end_message, self.done = end, message, True
         if message:
             self._event(message, mavlink.MAV_SEVERITY_CRITICAL if end == "vehicle_lost" else mavlink.MAV_SEVERITY_INFO)
-        if self.modes.armed:
-            self.modes.on_terminate(False, self._facts(), "exit")
+        if not self.modes.armed:
+            return
+        if end == "vehicle_lost":
+            self.modes.force_disarm("vehicle lost: motors to zero")
+        elif self.land.state.landed or self.modes.mode is Mode.GROUND:
+            self.modes.force_disarm("exit: disarmed on the ground")
+        else:
+            self._event(f"exit in {self.modes.mode}: no further commands (the vehicle's command-loss failsafe acts)",
+                        mavlink.MAV_SEVERITY_CRITICAL)
 
     # --- the loop ---------------------------------------------------------------------------
     def run(self) -> dict:
@@ -430,7 +535,7 @@ class FlightLoop:
                 now = clock()
                 period = HEARTBEAT_PERIOD_S if self.t0_usec is not None else 0.2  # knock often until answered
                 if now - last_heartbeat >= period:
-                    transport.heartbeat(self.armed, self.modes.mode.code)
+                    transport.heartbeat(self.modes.mode, self.armed)
                     last_heartbeat = now
                 timeout = base_timeout
                 if self._last_state_clock is not None and not self._state_lost:  # wake for the state watchdog
@@ -491,22 +596,28 @@ class FlightLoop:
                 "rejected_measurements": status.rejected_measurements}
 
     def summary(self) -> dict:
-        steps = max(self.stats.steps, 1)
+        """What the flight did.  The RMSE, the largest error and the saturation are over the
+        planned flight (TAKEOFF and MISSION: the steps the paper's Table 3 scores), None when
+        it had no step; ``end`` says how it ended (README "exit status")."""
+        n = self.scored_steps
         counters = self.transport.counters()
         rejected = dict(self.guard.rejected)
-        for reason, n in counters.get("unusable", {}).items():
-            rejected[reason] = rejected.get(reason, 0) + n
+        for reason, count in counters.get("unusable", {}).items():
+            rejected[reason] = rejected.get(reason, 0) + count
         return {
             "end": self.end or "completed",
             "end_message": self.end_message,
             "mode": str(self.modes.mode),
             "mode_history": [[str(old), str(new), reason] for old, new, reason in self.modes.history],
-            "rmse_position": math.sqrt(self.sum_sq_position / steps),
-            "rmse_xi": math.sqrt(self.sum_sq_xi / steps),
+            "rmse_position": math.sqrt(self.sum_sq_position / n) if n else None,
+            "rmse_xi": math.sqrt(self.sum_sq_xi / n) if n else None,
+            "max_position_error": math.sqrt(self.max_position_error) if n else None,
+            "scored_steps": n,
+            "limit_problems": self.limit_problems(),
             "duration_s": 0.0 if self.last_time_usec is None else (self.last_time_usec - self.t0_usec) * 1e-6,
             "steps": self.stats.steps,
             "state_source": self.source,
-            "saturation_fraction": self.saturated_steps / steps,
+            "saturation_fraction": self.saturated_steps / n if n else None,
             "loop": {"rate_hz": self.stats.rate_hz(), "control_rate_hz": self.options.rate_hz,
                      "lockstep": self.transport.lockstep,
                      "latency_us": self.stats.latency_us.summary(),

@@ -18,8 +18,16 @@ MAV_FRAME_BODY_FRD = 12
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP = 1
-# POSITION_TARGET_LOCAL_NED.type_mask: position, velocity and acceleration given; force, yaw, yaw rate ignored
-TARGET_TYPE_MASK_PVA = 0b0000_1100_0000_0000 | (1 << 9)
+# POSITION_TARGET_LOCAL_NED.type_mask: position, velocity and acceleration given (bit 9 clear:
+# acceleration, not force); yaw and yaw rate ignored (bits 10, 11)
+TARGET_TYPE_MASK_PVA = (1 << 10) | (1 << 11)
+# landing: the vertical position is a push into the ground, not a place (PX4 sends it NaN), so
+# POSITION_TARGET says z ignored (bit 2) and a simulator does not score it
+TARGET_TYPE_MASK_LANDING = TARGET_TYPE_MASK_PVA | (1 << 2)
+MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
+MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
+# base_mode of PX4's auto modes: custom mode, auto, guided, stabilized (pymavlink's px4_map)
+AUTO_MODE_FLAGS = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 4 | 8 | 16
 
 
 @dataclass(slots=True)
@@ -60,6 +68,17 @@ def sample_from_hil(state_msg, sensor_msg, home=frames.PX4_SITL_HOME) -> StateSa
     return StateSample(sensor_msg.time_usec, Measurement(
         frames.vec_ned_to_nwu(position_ned), frames.vec_ned_to_nwu(velocity_ned),
         frames.quat_ned_to_nwu(q_ned), frames.rates_frd_to_flu(rates_frd)), "hil_state")
+
+
+def heartbeat_fields(mode, armed: bool) -> tuple[int, int, int, int, int]:
+    """(type, autopilot, base_mode, custom_mode, system_status) of our HEARTBEAT, the same on the
+    vehicle link and the ground-station port: PX4's custom-mode encoding of the flight mode
+    (flightctl.modes.px4_mode), so QGroundControl, MAVSDK and pymavlink name it; CRITICAL in
+    failsafe, ACTIVE armed, STANDBY disarmed."""
+    from flightctl.modes import Mode, px4_mode
+    base = AUTO_MODE_FLAGS | (MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    status = MAV_STATE_CRITICAL if mode is Mode.FAILSAFE else (MAV_STATE_ACTIVE if armed else MAV_STATE_STANDBY)
+    return MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, px4_mode(mode), status
 
 
 def target_fields(reference):

@@ -13,6 +13,7 @@ from flightctl.trajectory import Hover, Step, Waypoints
 
 TAKEOFF_TIME_S = 8.0        # ground start: climb to the mission's first point in this time
 LAND_RATE_MPS = 0.5         # a commanded or failsafe landing descends at this rate
+ENDS_ON_GROUND_M = 0.05     # a mission whose last point is this low (m, up from home) ends in a landing
 ZERO3 = (0.0, 0.0, 0.0)
 
 
@@ -71,17 +72,20 @@ class Shifted:
 
 
 class LandHere:
-    """Land where the vehicle is: hold x, y and descend at a constant rate from loop time t0."""
+    """Land where the vehicle is: hold x, y and descend at a constant rate from loop time t0, on
+    through the ground: the reference keeps sinking until the land detector says landed (the
+    growing error winds the thrust down, as PX4's landing velocity setpoint does).  No end of its
+    own (``duration`` is infinite): the landing ends when the vehicle is landed."""
+
+    duration = math.inf
 
     def __init__(self, position, t0: float, descent_rate: float = LAND_RATE_MPS, yaw: float = 0.0):
         self.position, self.t0, self.rate, self.yaw = tuple(position), t0, descent_rate, yaw
-        self.duration = t0 + max(position[2], 0.0) / descent_rate + 1.0
 
     def sample(self, t: float):
-        z = max(self.position[2] - self.rate * max(t - self.t0, 0.0), 0.0)
-        vz = -self.rate if 0.0 < z < self.position[2] else 0.0
-        return Reference((self.position[0], self.position[1], z), (0.0, 0.0, vz), ZERO3, ZERO3, ZERO3,
-                         self.yaw, 0.0, 0.0)
+        elapsed = max(t - self.t0, 0.0)
+        return Reference((self.position[0], self.position[1], self.position[2] - self.rate * elapsed),
+                         (0.0, 0.0, -self.rate), ZERO3, ZERO3, ZERO3, self.yaw, 0.0, 0.0)
 
 
 class HoldHere:
@@ -94,12 +98,6 @@ class HoldHere:
 
     def sample(self, t: float):
         return self._reference
-
-
-def prepare() -> None:
-    """Pay the takeoff climb's one-off cost (the minimum-snap solve imports scipy, about 0.5 s)
-    before the vehicle is found, not in its first control step."""
-    Waypoints([0.0, TAKEOFF_TIME_S], [(0.0, 0.0, 0.0), (0.0, 0.0, 1.0)])
 
 
 def resolve_at_start(mission, position):

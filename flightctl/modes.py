@@ -1,31 +1,39 @@
-"""The flight-mode state machine: the one place that decides mode transitions (explicit modes, a defined action for each input's loss).
+"""The flight-mode state machine: the one place that decides mode transitions (explicit modes, a
+defined action for each input's loss).  Pure: no I/O, no clock; the loop hands in the facts.
 
-Modes (``Mode``; ``code`` is HEARTBEAT.custom_mode):
+Modes (``Mode``; each has PX4's custom mode, so ground stations name it, see :func:`px4_mode`):
 
-    DISARMED  motors off
-    GROUND    armed on the ground, motors off, waiting for takeoff / mission start
-    TAKEOFF   climbing from the ground to the mission's first point
-    MISSION   flying the mission
-    HOLD      hovering where the hold began (resumes the mission where it left it)
-    LAND      descending where the landing began, then disarmed
+    DISARMED  motors off                                           (PX4 AUTO.LOITER, disarmed)
+    GROUND    armed on the ground, motors idle, waiting for takeoff (AUTO.READY)
+    TAKEOFF   climbing from the ground to the mission's first point (AUTO.TAKEOFF)
+    MISSION   flying the mission                                   (AUTO.MISSION)
+    HOLD      hovering: where the hold began, or at the mission's last point when it ended
+              in the air (PX4 loiters at the last waypoint)        (AUTO.LOITER, "Hold")
+    LAND      descending where the landing began until the land detector says landed, then
+              disarmed after COM_DISARM_LAND                       (AUTO.LAND)
     FAILSAFE  no vehicle state: equal rotor thrusts at hover, then an open-loop descent
+                                                                   (AUTO.LAND, status CRITICAL)
 
-Transitions (each one reported through ``on_change(old, new, reason)``; the flight loop logs it in
-the events log and sends it as STATUSTEXT, then carries out the new mode's effects):
+Transitions (each one reported through ``on_change(old, new, reason)``; the flight loop logs it,
+sends it as STATUSTEXT and carries out the new mode's effects):
 
-    DISARMED --arm (checks pass)----------------------> GROUND
-    DISARMED --first sample in the air (by design)-----> MISSION
-    GROUND   --takeoff / mission start-----------------> TAKEOFF --climb done--> MISSION
+    DISARMED --arm (checks pass: fresh state, landed, parameters, level and still)--> GROUND
+    DISARMED --first sample clearly in the air (by design)----------------------------> MISSION
+    GROUND   --takeoff / mission start--> TAKEOFF --climb done--> MISSION
+    GROUND   --no takeoff for COM_DISARM_PRFLT--------------------------------------> DISARMED
     TAKEOFF, MISSION --hold / GCS lost (FS_GCS_ACT 1)--> HOLD --mission start--> TAKEOFF or MISSION
-    TAKEOFF, MISSION, HOLD --land / GCS lost (2) / signal with FS_TERM_ACT 1--> LAND
-    TAKEOFF, MISSION, LAND --trajectory ended----------> DISARMED (the flight is over)
-    any armed --state lost (FS_STATE_T), in the air, FS_STATE_ACT 0--> FAILSAFE
-    any armed --state lost on the ground, or FS_STATE_ACT 1----------> DISARMED (motors cut)
-    FAILSAFE --state back--> LAND (in the air) or DISARMED (on the ground)
-    any --disarm on the ground, forced disarm, signal with FS_TERM_ACT 0--> DISARMED
+    MISSION  --mission ended: on the ground, after a --duration limit or ``then`` land--> LAND
+    MISSION  --mission ended in the air (``then`` hold, PX4's default)------------------> HOLD
+    TAKEOFF, MISSION, HOLD --land / GCS lost (2) / signal-------------------------------> LAND
+    LAND     --landed for COM_DISARM_LAND-------------------------------------------------> DISARMED
+    any armed --state lost, in the air--> FAILSAFE (FS_STATE_ACT 0: hover thrust, then descend;
+               1: descend at once); landed --> DISARMED
+    FAILSAFE --state back--> LAND (in the air) or DISARMED (landed)
+    any --disarm while landed, forced disarm (21196)--> DISARMED
 
-Arming checks (:func:`arming_refusal`): a fresh state sample, a parameter set that passes
-:func:`parameter_problems`, on the ground, level and still.  Pure: no I/O, no clock.
+No path puts zero commands on the rotors in the air except a forced disarm and the loop's
+FS_LOST_T cut (the vehicle lost for good).  "On the ground" is the land detector's verdict
+(flightctl.land_detector), never a height.
 """
 from __future__ import annotations
 
@@ -37,10 +45,15 @@ from typing import Callable
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.control.quad import translational_divider
 
-AIRBORNE_HEIGHT_M = 0.05      # at or below this height (m, up) the vehicle is on the ground
 EULER_LIMIT = 1.2             # explicit Euler of the controller states needs k1 dt <= about 1.2
 MIN_THRUST_TO_WEIGHT = 1.2    # below this the rotors cannot hover with a margin to control
 N_ROTORS = 4
+AIRBORNE_START_M = 0.5        # a first sample this high (m) or this fast (m/s) is an airborne start
+AIRBORNE_START_MPS = 0.5
+
+# PX4's custom modes (px4_custom_mode.h): main mode AUTO with its sub modes
+PX4_MAIN_AUTO = 4
+PX4_AUTO_READY, PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_MISSION, PX4_AUTO_LAND = 1, 2, 3, 4, 6
 
 
 class Mode(Enum):
@@ -52,18 +65,33 @@ class Mode(Enum):
     LAND = 5
     FAILSAFE = 6
 
-    @property
-    def code(self) -> int:
-        return self.value
-
     def __str__(self) -> str:
         return self.name.lower()
 
 
 ARMED = frozenset({Mode.GROUND, Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND, Mode.FAILSAFE})
 FLYING = frozenset({Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND})  # closed loop on the controller
-STATE_ACT_HOLD_DESCEND, STATE_ACT_CUT = 0, 1
+SCORED = frozenset({Mode.TAKEOFF, Mode.MISSION})  # the planned flight, which the summary's RMSE scores
+PX4_SUB_MODE = {Mode.DISARMED: PX4_AUTO_LOITER, Mode.GROUND: PX4_AUTO_READY, Mode.TAKEOFF: PX4_AUTO_TAKEOFF,
+                Mode.MISSION: PX4_AUTO_MISSION, Mode.HOLD: PX4_AUTO_LOITER, Mode.LAND: PX4_AUTO_LAND,
+                Mode.FAILSAFE: PX4_AUTO_LAND}
+STATE_ACT_HOLD_DESCEND, STATE_ACT_DESCEND = 0, 1
 GCS_ACT_NONE, GCS_ACT_HOLD, GCS_ACT_LAND = 0, 1, 2
+TERM_ACT_LAND, TERM_ACT_HOLD = 0, 1
+MISSION_END = ("hold", "land")
+
+
+def px4_mode(mode: Mode) -> int:
+    """HEARTBEAT.custom_mode as PX4 encodes it: main mode << 16 | sub mode << 24."""
+    return (PX4_MAIN_AUTO << 16) | (PX4_SUB_MODE[mode] << 24)
+
+
+def requested_mode(main_mode: int, sub_mode: int) -> str | None:
+    """The request a MAV_CMD_DO_SET_MODE (PX4's main and sub mode) stands for, or None."""
+    if int(main_mode) != PX4_MAIN_AUTO:
+        return None
+    return {PX4_AUTO_LOITER: "hold", PX4_AUTO_MISSION: "mission_start", PX4_AUTO_LAND: "land",
+            PX4_AUTO_TAKEOFF: "takeoff"}.get(int(sub_mode))
 
 
 @dataclass
@@ -71,8 +99,8 @@ class Facts:
     """What the loop knows when it asks for a decision."""
 
     has_state: bool = False          # a sample has been accepted
-    state_age_s: float = math.inf    # wall seconds since the newest accepted sample
-    on_ground: bool = True           # the newest sample at or below AIRBORNE_HEIGHT_M
+    state_age_s: float = math.inf    # seconds (the loop's clock) since the newest accepted sample
+    landed: bool = True              # the land detector's verdict (flightctl.land_detector)
     not_level_or_still: str = ""     # why the vehicle is not level and still ("" if it is)
     param_problems: list = field(default_factory=list)
     fresh_limit_s: float = 1.0       # FS_STATE_T
@@ -83,6 +111,14 @@ def tilt_rad(quaternion) -> float:
     w, x, y, z = quaternion
     n = w * w + x * x + y * y + z * z
     return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y) / n)))
+
+
+def is_airborne_start(measurement) -> bool:
+    """The first sample of a vehicle flying already (the paper's start in trim on its reference):
+    at least AIRBORNE_START_M above the local origin or moving at AIRBORNE_START_MPS.  A vehicle
+    resting on legs, or on a box, is a ground start: it is armed with the checks and takes off."""
+    speed = math.sqrt(sum(v * v for v in measurement.velocity))
+    return measurement.position[2] >= AIRBORNE_START_M or speed >= AIRBORNE_START_MPS
 
 
 def level_and_still(measurement, params) -> str:
@@ -125,6 +161,8 @@ def parameter_problems(params, rate_hz: float) -> list[str]:
             problems.append(f"{name} {params[name]:g} at {rate_hz:g} Hz: k1 dt {params[name] * dt:.2f} > {EULER_LIMIT:g}")
     if params["FS_LOST_T"] < params["FS_STATE_T"]:
         problems.append("FS_LOST_T is shorter than FS_STATE_T")
+    if params["LND_MIN_THR"] > params["LND_LOW_THR"]:
+        problems.append("LND_MIN_THR is above LND_LOW_THR (maybe-landed would need less thrust than ground contact)")
     try:
         translational_divider(rate_hz, params["TRN_RATE_HZ"])
     except ValueError as exc:
@@ -136,21 +174,26 @@ def arming_refusal(facts: Facts) -> str:
     """'' when arming is allowed, else why not."""
     if not facts.has_state or facts.state_age_s > facts.fresh_limit_s:
         return "no fresh vehicle state"
-    if not facts.on_ground:
-        return "refusing to arm in the air"
+    if not facts.landed:
+        return "refusing to arm: not landed (the land detector says the vehicle moves or flies)"
     if facts.param_problems:
         return "parameters: " + "; ".join(facts.param_problems)
     return facts.not_level_or_still
 
 
 class ModeMachine:
-    """The flight mode and every decision to change it; see the module docstring."""
+    """The flight mode and every decision to change it; see the module docstring.
+    ``then``: what a mission that ends in the air does, "hold" (PX4's default) or "land"."""
 
-    def __init__(self, on_change: Callable[[Mode, Mode, str], None]):
+    def __init__(self, on_change: Callable[[Mode, Mode, str], None], then: str = "hold"):
+        if then not in MISSION_END:
+            raise ValueError(f"then must be one of {', '.join(MISSION_END)}, not {then!r}")
         self.mode = Mode.DISARMED
+        self.then = then
         self._on_change = on_change
         self.resume_mode = Mode.MISSION  # what a hold returns to
         self.history: list[tuple[Mode, Mode, str]] = []
+        self.mission_completed = False
 
     @property
     def mode(self) -> Mode:
@@ -185,7 +228,6 @@ class ModeMachine:
     def request(self, command: str, facts: Facts) -> tuple[bool, str]:
         """arm, disarm, force_disarm, takeoff, mission_start, hold, land: (accepted, reason)."""
         mode = self.mode
-        in_air = not facts.on_ground
         if command == "arm":
             if self.armed:
                 return True, "already armed"
@@ -195,8 +237,8 @@ class ModeMachine:
             self._go(Mode.GROUND, "armed on the ground")
             return True, "armed"
         if command == "disarm":
-            if self.armed and in_air:
-                return False, "refusing to disarm in flight (force with param2 = 21196)"
+            if self.armed and not facts.landed and mode is not Mode.GROUND:
+                return False, "refusing to disarm: not landed (force with param2 = 21196)"
             self._go(Mode.DISARMED, "disarmed by the ground station")
             return True, "disarmed"
         if command == "force_disarm":
@@ -218,36 +260,52 @@ class ModeMachine:
                 return False, f"cannot hold in {mode}"
             return True, "holding"
         if command == "land":
-            if mode not in FLYING or not in_air:
+            if mode is Mode.LAND:
+                return True, "landing"
+            if mode not in FLYING:
                 return False, "not flying"
             self._go(Mode.LAND, "landing")
             return True, "landing"
         return False, f"unknown request {command!r}"
 
-    def on_step(self, takeoff_done: bool, trajectory_done: bool) -> None:
-        """After a control step: the climb reached the mission; the mission or landing ended."""
-        if not (takeoff_done or trajectory_done):
-            return  # the common case
-        if self.mode is Mode.TAKEOFF and takeoff_done:
+    def on_step(self, takeoff_done: bool, trajectory_done: bool, ends_on_ground: bool,
+                truncated: bool, landed_for_s: float, idle_for_s: float, params) -> None:
+        """After a control step: the climb reached the mission; the mission ended (on the ground,
+        cut by a --duration limit, or in the air); a landing is over (landed for
+        COM_DISARM_LAND); the vehicle waited armed on the ground too long (COM_DISARM_PRFLT)."""
+        mode = self.mode
+        if mode is Mode.TAKEOFF and takeoff_done:
             self._go(Mode.MISSION, "takeoff complete")
-        elif self.mode in (Mode.TAKEOFF, Mode.MISSION, Mode.LAND) and trajectory_done:
-            self._go(Mode.DISARMED, "landed" if self.mode is Mode.LAND else "mission complete")
+        elif mode is Mode.MISSION and trajectory_done:
+            self.mission_completed = True
+            if ends_on_ground:
+                self._go(Mode.LAND, "mission complete: landing")
+            elif truncated:
+                self._go(Mode.LAND, "mission complete (duration limit): landing")
+            elif self.then == "land":
+                self._go(Mode.LAND, "mission complete: landing (then land)")
+            else:
+                self._go(Mode.HOLD, "mission complete: holding at its last point")
+        elif mode is Mode.LAND and landed_for_s >= float(params["COM_DISARM_LAND"]):
+            self._go(Mode.DISARMED, "landed")
+        elif mode is Mode.GROUND and 0.0 < float(params["COM_DISARM_PRFLT"]) <= idle_for_s:
+            self._go(Mode.DISARMED, f"no takeoff for {float(params['COM_DISARM_PRFLT']):g} s (COM_DISARM_PRFLT): disarmed")
 
     def on_state_lost(self, facts: Facts, action: int) -> None:
         """No state sample for FS_STATE_T (FS_STATE_ACT is ``action``)."""
         if not self.armed or self.mode is Mode.FAILSAFE:
             return
-        if facts.on_ground or self.mode is Mode.GROUND:
-            self._go(Mode.DISARMED, "state lost on the ground: motors cut")
-        elif action == STATE_ACT_CUT:
-            self._go(Mode.DISARMED, "state lost: motors cut (FS_STATE_ACT 1)")
+        if facts.landed or self.mode is Mode.GROUND:
+            self._go(Mode.DISARMED, "state lost on the ground: disarmed")
+        elif action == STATE_ACT_DESCEND:
+            self._go(Mode.FAILSAFE, "state lost: open-loop descent (FS_STATE_ACT 1)")
         else:
             self._go(Mode.FAILSAFE, "state lost: hover thrust, then descend")
 
     def on_state_back(self, facts: Facts) -> None:
         if self.mode is Mode.FAILSAFE:
-            if facts.on_ground:
-                self._go(Mode.DISARMED, "state back, on the ground: disarmed")
+            if facts.landed:
+                self._go(Mode.DISARMED, "state back, landed: disarmed")
             else:
                 self._go(Mode.LAND, "state back after a loss: landing")
 
@@ -259,9 +317,19 @@ class ModeMachine:
         elif action == GCS_ACT_LAND and self.mode in (Mode.TAKEOFF, Mode.MISSION, Mode.HOLD):
             self._go(Mode.LAND, "ground station lost: landing")
 
-    def on_terminate(self, land: bool, facts: Facts, signal_name: str) -> None:
-        """SIGINT/SIGTERM: land first when ``land`` (FS_TERM_ACT 1) and flying, else cut."""
-        if land and self.mode in FLYING and not facts.on_ground:
-            self._go(Mode.LAND, f"{signal_name}: landing before exit")
+    def force_disarm(self, reason: str) -> None:
+        """The loop's own end of a flight (flightctl.loop.FlightLoop._finish): disarmed."""
+        self._go(Mode.DISARMED, reason)
+
+    def on_terminate(self, facts: Facts, signal_name: str, action: int = TERM_ACT_LAND) -> None:
+        """SIGINT/SIGTERM: in the air land (FS_TERM_ACT 0) or hold (1); on the ground disarm."""
+        if self.mode in FLYING and not facts.landed:
+            if action == TERM_ACT_HOLD and self.mode in (Mode.TAKEOFF, Mode.MISSION):
+                self.resume_mode = self.mode
+                self._go(Mode.HOLD, f"{signal_name}: holding (FS_TERM_ACT 1); a second signal lands")
+            elif self.mode is not Mode.LAND:
+                self._go(Mode.LAND, f"{signal_name}: landing before exit")
+        elif self.mode is Mode.FAILSAFE:
+            pass  # already descending with no state to land on
         else:
-            self._go(Mode.DISARMED, f"{signal_name}: motors to zero")
+            self._go(Mode.DISARMED, f"{signal_name}: disarmed")

@@ -102,6 +102,15 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _real("MOT_T_MAX", 4.0, 0.1, 100.0, "N", "Thrust of one rotor at full command (T = T_max u^2)"),
     _int("MOT_FRAME", 0, 0, 1, "-", "Rotor geometry and wire order: 0 plus (paper), 1 PX4 quad-X",
          reboot=True),
+    # --- MPC: the vehicle's envelope a mission may use (PX4's names and defaults) -----------
+    _real("MPC_XY_VEL_MAX", 12.0, 0.1, 30.0, "m/s", "Largest horizontal speed a mission may ask for"),
+    _real("MPC_Z_VEL_MAX_UP", 3.0, 0.1, 10.0, "m/s", "Largest climb rate a mission may ask for"),
+    _real("MPC_Z_VEL_MAX_DN", 1.5, 0.1, 10.0, "m/s", "Largest descent rate a mission may ask for"),
+    _real("MPC_ACC_HOR", 3.0, 0.1, 20.0, "m/s^2", "Largest horizontal acceleration of a mission",
+          "Also bounded by the tilt limit: g tan(GDN_TILT_MAX)."),
+    _real("MPC_ACC_UP_MAX", 4.0, 0.1, 20.0, "m/s^2", "Largest upward acceleration of a mission"),
+    _real("MPC_ACC_DOWN_MAX", 3.0, 0.1, 20.0, "m/s^2", "Largest downward acceleration of a mission"),
+    _real("MPC_JERK_AUTO", 4.0, 0.1, 100.0, "m/s^3", "Largest jerk of a mission's legs"),
     # --- LOOP: rates ------------------------------------------------------------------------
     _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",
           "The rate the controller is stepped at.  flightctl sets it to the rate it flies (--rate, or"
@@ -121,13 +130,17 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           "Wall clock in every mode: in lockstep the simulated clock stops with the stream, so it cannot"
           " time its own loss."),
     _int("FS_STATE_ACT", 0, 0, 1, "-",
-         "State-loss action: 0 hover thrust then descend (on the ground: cut), 1 cut the motors"),
+         "State-loss action in the air: 0 hover thrust for FS_HOLD_T, then descend; 1 descend at once",
+         "On the ground (landed) a state loss disarms.  No state-loss action cuts the motors in the air;"
+         " only FS_LOST_T does, when the vehicle is lost for good."),
     _real("FS_HOLD_T", 2.0, 0.0, 60.0, "s", "State loss in the air: equal hover thrusts this long, then descend"),
     _real("FS_DESC_THR", 0.9, 0.5, 1.0, "-", "Open-loop descent thrust after FS_HOLD_T, fraction of hover"),
     _real("FS_LOST_T", 5.0, 0.1, 600.0, "s", "No state sample for this long: vehicle lost, flightctl exits (3)"),
     _real("FS_GCS_T", 5.0, 0.5, 300.0, "s", "No heartbeat from a connected ground station this long: GCS lost"),
     _int("FS_GCS_ACT", 0, 0, 2, "-", "GCS-loss action: 0 none (reported), 1 hold position, 2 land"),
-    _int("FS_TERM_ACT", 0, 0, 1, "-", "On SIGINT/SIGTERM: 0 motors to zero, 1 land first (again: cut)"),
+    _int("FS_TERM_ACT", 0, 0, 1, "-", "On SIGINT/SIGTERM in the air: 0 land, then exit; 1 hold (a second signal lands)",
+         "On the ground the vehicle is disarmed and flightctl exits.  While landing, a further signal makes"
+         " flightctl exit without a last command (the vehicle's own command-loss failsafe then acts)."),
     _real("FS_POS_JUMP", 1.0, 0.01, 1000.0, "m",
           "Largest position step between samples beyond velocity x time; more is rejected"),
     _real("FS_GYRO_MAX", 34.9, 1.0, 100.0, "rad/s", "Gyro range: a sample with a body rate beyond it is rejected"),
@@ -135,6 +148,20 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _real("FS_ARM_TILT", 0.2, 0.01, 1.0, "rad", "Arming on the ground: largest tilt (level check)"),
     _real("FS_ARM_RATE", 0.2, 0.01, 5.0, "rad/s", "Arming on the ground: largest body rate (still check)"),
     _real("FS_ARM_VEL", 0.3, 0.01, 5.0, "m/s", "Arming on the ground: largest speed (still check)"),
+    # --- LNDMC / LND: the land detector (PX4's names and defaults where they mean the same) -----
+    _real("LNDMC_Z_VEL_MAX", 0.25, 0.0, 5.0, "m/s", "Land detector: largest vertical speed that counts as still"),
+    _real("LNDMC_XY_VEL_MAX", 1.5, 0.0, 10.0, "m/s", "Land detector: largest horizontal speed that counts as still"),
+    _real("LNDMC_ROT_MAX", 20.0, 0.1, 360.0, "deg/s", "Land detector: largest roll/pitch rate that counts as not rotating"),
+    _real("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "s", "Land detector: ground contact, maybe landed, landed each take a third of this"),
+    _real("LND_LOW_THR", 0.3, 0.0, 1.0, "-", "Land detector: thrust below this fraction of hover is low (ground contact)",
+          "PX4's 30 % of the range from MPC_THR_MIN to hover, our controllers' minimum thrust being zero."),
+    _real("LND_MIN_THR", 0.1, 0.0, 1.0, "-", "Land detector: thrust below this fraction of hover is minimal (maybe landed)"),
+    _real("COM_DISARM_LAND", 2.0, 0.0, 20.0, "s", "Disarm this long after landing"),
+    _real("COM_DISARM_PRFLT", 10.0, 0.0, 600.0, "s", "Disarm when armed on the ground this long without taking off (0: never)"),
+    # --- FLT: what a flight must stay within to count as completed -----------------------------
+    _real("FLT_ERR_MAX", 2.0, 0.01, 1000.0, "m", "Largest position error of the mission (measured) for a completed flight"),
+    _real("FLT_RMSE_MAX", 1.0, 0.001, 1000.0, "m", "Largest position RMSE of the mission (measured) for a completed flight"),
+    _real("FLT_SAT_MAX", 0.05, 0.0, 1.0, "-", "Largest fraction of the mission's steps with a saturated rotor"),
     # --- GCS: who may command ------------------------------------------------------------------
     _int("GCS_SYSID_ALLOW", 0, 0, 255, "-",
          "Ground station allowed to command and set parameters: 0 any id but ours, else only it",

@@ -305,19 +305,31 @@ class ParamSet:
         return x
 
     # --- files -------------------------------------------------------------------------------
-    def load_file(self, path, armed: bool = False, fmt: str | None = None) -> dict[str, Value]:
+    def load_file(self, path, armed: bool = False, fmt: str | None = None,
+                  compid: int | None = None) -> dict[str, Value]:
         """Parse and validate a parameter file without applying it: ``{name: value}`` for each
-        line.  Every problem is collected and raised at once as :class:`ParamFileError`."""
+        line.  Every problem is collected and raised at once as :class:`ParamFileError`.  The
+        file is UTF-8, with or without a byte-order mark; with ``compid``, a QGC line for another
+        component is refused (a sim_bridge file, component 200, given to flightctl, 1)."""
         values, lines, errors = {}, {}, []
-        with open(path, encoding="utf-8") as f:
-            rows = [(n, line.split("#", 1)[0].strip()) for n, line in enumerate(f, 1)]
+        with open(path, "rb") as f:
+            data = f.read()
+        try:
+            text = data.decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            line = data.count(b"\n", 0, e.start) + 1
+            raise ParamFileError(path, [(line, f"not a text parameter file (byte 0x{data[e.start]:02x} is not "
+                                               "UTF-8)")]) from None
+        rows = [(n, line.split("#", 1)[0].strip()) for n, line in enumerate(text.splitlines(), 1)]
         rows = [(n, text) for n, text in rows if text]
+        if not rows:
+            raise ParamFileError(path, [(1, "no parameters in the file (empty, or comments only)")])
         fmt = fmt or next((s for s in map(_shape, (t for _, t in rows)) if s), "mavproxy")
         if fmt not in FORMATS:
             raise ValueError(f"unknown parameter file format {fmt!r}; one of {FORMATS}")
         for n, text in rows:
             try:
-                name, value = self._parse_line(text, fmt)
+                name, value = self._parse_line(text, fmt, compid)
                 if name in lines:
                     raise ParamError(f"{name}: duplicate, first set on line {lines[name]}")
                 lines[name] = n
@@ -328,11 +340,11 @@ class ParamSet:
             raise ParamFileError(path, errors)
         return values
 
-    def load(self, path, armed: bool = False, fmt: str | None = None) -> dict[str, Value]:
+    def load(self, path, armed: bool = False, fmt: str | None = None, compid: int | None = None) -> dict[str, Value]:
         """Load a file all-or-nothing; return ``{name: new value}`` for what changed."""
-        return self.update(self.load_file(path, armed, fmt), armed)
+        return self.update(self.load_file(path, armed, fmt, compid), armed)
 
-    def _parse_line(self, text: str, fmt: str) -> tuple[str, float]:
+    def _parse_line(self, text: str, fmt: str, expected_compid: int | None = None) -> tuple[str, float]:
         if fmt == "qgc":
             fields = text.split()
             if len(fields) != 5:
@@ -341,6 +353,10 @@ class ParamSet:
             sysid, compid, name, value, code = fields
             if not (sysid.isdigit() and compid.isdigit()):
                 raise ParamError("malformed line: vehicle and component ids must be integers")
+            if expected_compid is not None and int(compid) != expected_compid:
+                owner = {1: "flightctl's (the autopilot)", 200: "sim_bridge's"}.get(int(compid), "another component's")
+                raise ParamError(f"component {compid}: a parameter of {owner}, this program's are "
+                                 f"component {expected_compid}")
             if not code.isdigit() or int(code) not in MAV_INT_CODES | {MAV_REAL32}:
                 raise ParamError(f"malformed line: unknown MAV_PARAM_TYPE {code!r}")
         else:
@@ -378,11 +394,12 @@ class ParamSet:
 
 
 def _shape(text: str) -> str | None:
-    """File format a data line looks like, or None if it looks like none."""
+    """File format a data line looks like, or None if it looks like none: two leading integers
+    make a QGC line, whatever its column count (so a short one is diagnosed as QGC)."""
     fields = text.split()
     if "," in text:
         return "mp"
-    if len(fields) == 5 and fields[0].isdigit() and fields[1].isdigit():
+    if len(fields) >= 3 and fields[0].isdigit() and fields[1].isdigit():
         return "qgc"
     return "mavproxy" if len(fields) == 2 else None
 
@@ -390,6 +407,9 @@ def _shape(text: str) -> str | None:
 def _write(path, comments: Iterable[str], rows: Iterable[str]) -> None:
     """Write comment lines and data rows atomically (temporary file, then rename)."""
     text = "".join(f"# {c}".rstrip() + "\n" for c in comments) + "".join(r + "\n" for r in rows)
+    directory = os.path.dirname(os.fspath(path)) or "."
+    if not os.path.isdir(directory):
+        raise FileNotFoundError(f"{os.fspath(path)}: directory {directory} does not exist")
     tmp = f"{os.fspath(path)}.tmp"
     with open(tmp, "w", encoding="utf-8", newline="\n") as f:
         f.write(text)

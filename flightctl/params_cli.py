@@ -2,14 +2,17 @@
 
   list                      every parameter: name, value, unit, description
   show NAME                 one parameter in full (range, default, description)
-  check FILE                validate a .params file (QGC, MAVProxy or Mission Planner format)
+  check FILE                validate a .params file (QGC, MAVProxy or Mission Planner format): every
+                            value against its declaration, then the set as a whole (the preflight
+                            checks flightctl arms with)
   diff FILE                 what FILE changes against the declared defaults
   export [--format F]       the defaults (or --params FILE over them) as qgc, mavproxy or mp
   save FILE [--gcs PORT]    write the current values: of a running flightctl fetched over its
                             ground-station port, or of --params FILE over the defaults
   docs                      the Markdown reference (params/README.md is generated from it)
 
-Exit status 0 on success, 1 when check finds errors (each as file:line: reason), 2 on misuse.
+Exit status 0 on success, 1 when check finds errors (each as file:line: reason, then the
+preflight problems), 2 on misuse (a bad option, an unreadable or invalid --params file).
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import argparse
 import sys
 import time
 
+from flightctl import cli_args
 from flightctl.params import ParamError, ParamSet, format_value, markdown_table
 
 
@@ -35,8 +39,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     export.add_argument("--format", choices=("qgc", "mavproxy", "mp"), default="qgc")
     save = sub.add_parser("save", help="write the current values to FILE (QGC format)")
     save.add_argument("file")
-    save.add_argument("--gcs", type=int, metavar="PORT", help="fetch them from a running flightctl's ground-station port")
-    save.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the parameters (with --gcs)")
+    save.add_argument("--gcs", type=cli_args.port, metavar="PORT", help="fetch them from a running flightctl's ground-station port")
+    save.add_argument("--timeout", type=cli_args.positive, default=10.0, help="seconds to wait for the parameters (with --gcs)")
     sub.add_parser("docs", help="print the Markdown reference")
     return ap
 
@@ -60,12 +64,17 @@ def _fetch_over_mavlink(params: ParamSet, port: int, timeout: float) -> None:
     params.update({name: params.from_wire(name, value) for name, value in got.items() if name in params})
 
 
-def main(argv, prog: str, factory, compid: int = 1) -> int:
+def main(argv, prog: str, factory, compid: int = 1, preflight=None) -> int:
+    """``preflight(values) -> [problem, ...]``: the checks of the parameter set as a whole that
+    ``check`` runs after the per-value ones (flightctl's arming checks)."""
     args = _parser(prog).parse_args(argv)
     params: ParamSet = factory()
     try:
-        if args.params:
-            params.load(args.params)
+        params.load(args.params, compid=compid) if args.params else None
+    except (ParamError, OSError) as exc:
+        print(f"{prog}: --params: {exc}", file=sys.stderr)
+        return 2
+    try:
         if args.command == "list":
             for p in params.decls:
                 print(f"{p.name:<16} {format_value(p, params[p.name]):>12} {p.unit:<12} {p.short}")
@@ -81,10 +90,17 @@ def main(argv, prog: str, factory, compid: int = 1) -> int:
                   f"range {format_value(p, p.min)} .. {format_value(p, p.max)}"
                   + ("; cannot change while armed" if p.reboot_required else ""))
         elif args.command == "check":
-            values = params.load_file(args.file)
-            print(f"{args.file}: {len(values)} parameters, all valid")
+            values = params.load_file(args.file, compid=compid)
+            problems = preflight({**params.as_dict(), **values}) if preflight is not None else []
+            if problems:
+                for problem in problems:
+                    print(f"{args.file}: {problem}", file=sys.stderr)
+                print(f"{args.file}: {len(values)} parameters, each valid, but the set fails "
+                      f"{len(problems)} preflight check(s): flightctl would refuse to arm", file=sys.stderr)
+                return 1
+            print(f"{args.file}: {len(values)} parameters, all valid (each, and the set's preflight checks)")
         elif args.command == "diff":
-            values = params.load_file(args.file)
+            values = params.load_file(args.file, compid=compid)
             changed = {n: v for n, v in values.items() if v != params[n]}
             for name, value in changed.items():
                 p = params.decl(name)
@@ -100,6 +116,7 @@ def main(argv, prog: str, factory, compid: int = 1) -> int:
                  "mp": lambda: params.save_mission_planner(path)}[args.format]()
                 sys.stdout.write(io.open(path).read())
         elif args.command == "save":
+            cli_args.check_output_file("save", args.file)
             source = f"fetched from a running flightctl on UDP {args.gcs}" if args.gcs else (
                 f"from {args.params} over the declared defaults" if args.params else "the declared defaults")
             if args.gcs:
@@ -111,7 +128,7 @@ def main(argv, prog: str, factory, compid: int = 1) -> int:
     except ParamError as exc:
         print(str(exc), file=sys.stderr)
         return 1
-    except OSError as exc:
+    except (OSError, cli_args.UsageError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -4,7 +4,7 @@ Every trajectory has ``sample(t) -> Reference`` (t in s since the mission start)
 (s, when the mission ends) and ``initial()`` (= ``sample(0)``).  The guidance (eq 31-33, with the
 corrections of docs/paper_corrections.md) feeds forward the reference's acceleration, jerk and snap, so
 all of them are analytic.  ``sample`` runs once per control step at 1 kHz: plain ``math`` on
-floats; the numpy/scipy work (the minimum-snap solve) happens once, at construction.
+floats.
 
 Units: metres, seconds, radians; yaw about +z (up), 0 = north, counter-clockwise positive.
 Pure: no clock, no I/O except the explicit file loaders.
@@ -14,11 +14,11 @@ from __future__ import annotations
 import bisect
 import json
 import math
+from dataclasses import dataclass
 from os import PathLike
 from typing import Sequence
 
-import numpy as np
-
+from flightctl.constants import GRAVITY_MPS2
 from flightctl.control.types import Reference, Vec3
 from flightctl.control.types import at_rest as _at_rest
 
@@ -112,80 +112,16 @@ class Step(_Trajectory):
         return self._after if t >= self.step_time else self._before
 
 
-# --- minimum snap -----------------------------------------------------------------------------
+# --- waypoints: straight legs, rest to rest ------------------------------------------------------
 
-_DEGREE = 7  # 7th-order segments: the minimum-snap optimum is piecewise of degree 2*4 - 1
-_TERMS = _DEGREE + 1
-
-
-def _derivative_row(order: int, s: float) -> np.ndarray:
-    """d^order/ds^order of the monomials (1, s, ..., s^7), evaluated at s."""
-    row = np.zeros(_TERMS)
-    for j in range(order, _TERMS):
-        row[j] = math.perm(j, order) * s ** (j - order)
-    return row
-
-
-def _snap_cost_matrix() -> np.ndarray:
-    """Q with integral_0^1 (d^4 p / ds^4)^2 ds = a^T Q a for p(s) = sum_j a_j s^j."""
-    q = np.zeros((_TERMS, _TERMS))
-    for j in range(4, _TERMS):
-        for k in range(4, _TERMS):
-            q[j, k] = math.perm(j, 4) * math.perm(k, 4) / (j + k - 7)
-    return q
-
-
-def _solve_minimum_snap(times: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Coefficients c[segment, j, axis] of p(tau) = sum_j c_j tau^j, tau = t - times[segment].
-
-    Minimises sum over segments of integral (d^4 p / dt^4)^2 dt subject to: each segment passes
-    through its two waypoints; velocity, acceleration, jerk zero at both ends; derivatives 1..4
-    continuous at interior waypoints.  Solved through the sparse KKT system in normalised time
-    s = tau / T (T the segment duration), one factorisation for all axes."""
-    durations = np.diff(times)
-    segments, axes = len(durations), values.shape[1]
-    mean = durations.mean()
-    import scipy.sparse  # lazily: only waypoint missions need it, and it costs start-up time
-    import scipy.sparse.linalg
-
-    cost = scipy.sparse.block_diag([_snap_cost_matrix() * (mean / T) ** 7 for T in durations])
-    rows, cols, entries, targets = [], [], [], []
-
-    def constrain(terms: list[tuple[int, np.ndarray]], target) -> None:
-        for segment, row in terms:
-            for j in np.flatnonzero(row):
-                rows.append(len(targets))
-                cols.append(_TERMS * segment + j)
-                entries.append(row[j])
-        targets.append(np.broadcast_to(target, (axes,)))
-
-    for i in range(segments):
-        constrain([(i, _derivative_row(0, 0.0))], values[i])
-        constrain([(i, _derivative_row(0, 1.0))], values[i + 1])
-    for order in (1, 2, 3):  # at rest at both ends
-        constrain([(0, _derivative_row(order, 0.0))], 0.0)
-        constrain([(segments - 1, _derivative_row(order, 1.0))], 0.0)
-    for i in range(segments - 1):  # d^k/dtau^k = (d^k/ds^k) / T^k continuous, k = 1..4
-        ratio = math.sqrt(durations[i + 1] / durations[i])
-        for order in range(1, 5):
-            constrain([(i, _derivative_row(order, 1.0) * ratio ** order),
-                       (i + 1, -_derivative_row(order, 0.0) / ratio ** order)], 0.0)
-
-    unknowns = _TERMS * segments
-    a = scipy.sparse.csr_matrix((entries, (rows, cols)), shape=(len(targets), unknowns))
-    b = np.array(targets)
-    kkt = scipy.sparse.bmat([[cost, a.T], [a, None]], format="csc")
-    rhs = np.vstack([np.zeros((unknowns, axes)), b])
-    try:
-        normalised = scipy.sparse.linalg.splu(kkt).solve(rhs)[:unknowns]
-    except RuntimeError as error:
-        raise ValueError(f"minimum-snap system is singular: {error}") from None
-    residual = np.abs(a @ normalised - b).max()
-    if not (np.all(np.isfinite(normalised)) and residual <= 1e-6 * (1.0 + np.abs(b).max())):
-        raise ValueError("minimum-snap system is ill-conditioned (segment durations too uneven?)")
-    normalised = normalised.reshape(segments, _TERMS, axes)
-    powers = durations[:, None] ** np.arange(_TERMS)[None, :]  # a_j s^j = (a_j / T^j) tau^j
-    return normalised / powers[:, :, None]
+# the 7th-order smooth step sigma(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1] and its
+# derivatives, highest power first (Horner); its peaks bound a leg's speed, acceleration, jerk, snap
+_SIGMA = ((-20.0, 70.0, -84.0, 35.0, 0.0, 0.0, 0.0, 0.0),
+          (-140.0, 420.0, -420.0, 140.0, 0.0, 0.0, 0.0),
+          (-840.0, 2100.0, -1680.0, 420.0, 0.0, 0.0),
+          (-4200.0, 8400.0, -5040.0, 840.0, 0.0),
+          (-16800.0, 25200.0, -10080.0, 840.0))
+SIGMA_PEAKS = (1.0, 2.1875, 7.513188404, 52.5, 840.0)  # max |sigma^(k)| on [0, 1], k = 0..4
 
 
 def _horner(coefficients: tuple[float, ...], tau: float) -> float:
@@ -197,18 +133,24 @@ def _horner(coefficients: tuple[float, ...], tau: float) -> float:
 
 
 class Waypoints(_Trajectory):
-    """Minimum-snap path through positions (NWU m) at times (s), from rest to rest.
+    """Waypoint to waypoint along straight legs (NWU m, at the given times s), resting at each.
 
-    Each segment and axis (x, y, z, yaw) is a 7th-order polynomial of the segment's local time,
-    continuous up to snap at interior waypoints (the optimum is in fact continuous to the 6th
-    derivative, the problem's natural conditions); velocity, acceleration and jerk are zero at
-    the ends.  Before the first and after the last time the reference rests at the end points.
-    The path rounds corners: it is smooth, not stop-and-go.  yaws (rad, optional) are unwrapped
-    so each leg turns the short way; ``sample`` returns yaw wrapped to [-pi, pi].
+    Leg i runs p(t) = p_i + (p_(i+1) - p_i) sigma(tau), tau = (t - t_i) / T_i, with the 7th-order
+    smooth step sigma (zero velocity, acceleration and jerk at both ends, monotone from 0 to 1):
+    the reference never leaves the segment between two consecutive waypoints, so never the box
+    they span; a waypoint repeated in position is a hold; the acceleration fed forward is
+    continuous (the snap steps at the waypoints).  This is the minimum-snap path of each leg taken
+    alone, which through unevenly timed waypoints of a whole mission swings far outside them
+    (a climb to 2.5 m held for 32 s flew to 10 m); stopping at each waypoint, as PX4's mission
+    does at a waypoint with no acceptance overshoot, cannot.  Each leg's peak speed is
+    2.1875 |dp| / T_i, acceleration 7.51 |dp| / T_i^2, jerk 52.5 |dp| / T_i^3
+    (:data:`SIGMA_PEAKS`); :func:`check_envelope` refuses a mission beyond the vehicle's.
+    ``yaws`` (rad, optional) turn the short way on each leg, with the same smooth step;
+    ``labels`` name each waypoint in messages (e.g. a file's line).
     """
 
     def __init__(self, times: Sequence[float], positions: Sequence[Sequence[float]],
-                 yaws: Sequence[float] | None = None) -> None:
+                 yaws: Sequence[float] | None = None, labels: Sequence[str] | None = None) -> None:
         if len(times) < 2 or len(positions) != len(times):
             raise ValueError(f"need at least 2 waypoints and one position per time, got "
                              f"{len(times)} times and {len(positions)} positions")
@@ -219,40 +161,116 @@ class Waypoints(_Trajectory):
             if not times_s[i] > times_s[i - 1]:
                 raise ValueError(f"times must be strictly increasing: times[{i}] = "
                                  f"{times_s[i]} after {times_s[i - 1]}")
-        points = [_vec3(f"positions[{i}]", p) for i, p in enumerate(positions)]
-        yaw_rad = np.unwrap([_finite(f"yaws[{i}]", y) for i, y in enumerate(yaws)]
-                            if yaws is not None else np.zeros(len(times_s)))
-        values = np.column_stack([np.array(points), yaw_rad])
-        coefficients = _solve_minimum_snap(np.array(times_s), values)
+        self.points: tuple[Vec3, ...] = tuple(_vec3(f"positions[{i}]", p) for i, p in enumerate(positions))
+        yaw_rad = [0.0] * len(times_s) if yaws is None else [_finite(f"yaws[{i}]", y) for i, y in enumerate(yaws)]
+        for i in range(1, len(yaw_rad)):  # unwrapped: each leg turns the short way
+            yaw_rad[i] = yaw_rad[i - 1] + math.remainder(yaw_rad[i] - yaw_rad[i - 1], math.tau)
+        self.labels = tuple(labels) if labels is not None else tuple(f"waypoint {i + 1}" for i in range(len(times_s)))
         self.times: tuple[float, ...] = tuple(times_s)
+        self.yaws = tuple(yaw_rad)
         self.duration = times_s[-1]
-        # polynomials[segment][axis]: ascending coefficients in local time (s); for tools, tests
-        self.polynomials = tuple(tuple(tuple(float(c) for c in coefficients[i, :, axis])
-                                       for axis in range(4)) for i in range(len(points) - 1))
-        # _derivatives[segment][axis][order]: order-th derivative, highest power first (Horner)
-        self._derivatives = tuple(
-            tuple(tuple(tuple(float(c) * math.perm(j, order) for j, c in enumerate(poly)
-                              if j >= order)[::-1] for order in range(5)) for poly in segment)
-            for segment in self.polynomials)
-        self._first = _at_rest(points[0], math.remainder(yaw_rad[0], math.tau))
-        self._last = _at_rest(points[-1], math.remainder(yaw_rad[-1], math.tau))
+        self._first = _at_rest(self.points[0], math.remainder(yaw_rad[0], math.tau))
+        self._last = _at_rest(self.points[-1], math.remainder(yaw_rad[-1], math.tau))
+
+    def leg_peaks(self, i: int) -> tuple[float, float, float, float, float]:
+        """Leg i's peak horizontal speed, climb rate, descent rate (m/s), horizontal and vertical
+        acceleration (m/s^2), and the largest jerk (m/s^3): from :data:`SIGMA_PEAKS`."""
+        (x0, y0, z0), (x1, y1, z1) = self.points[i], self.points[i + 1]
+        T = self.times[i + 1] - self.times[i]
+        h, dz = math.hypot(x1 - x0, y1 - y0), z1 - z0
+        v, a, j = SIGMA_PEAKS[1] / T, SIGMA_PEAKS[2] / T ** 2, SIGMA_PEAKS[3] / T ** 3
+        return (h * v, max(dz, 0.0) * v, max(-dz, 0.0) * v, h * a, abs(dz) * a, math.hypot(h, dz) * j)
 
     def sample(self, t: float) -> Reference:
         times = self.times
-        if t < times[0]:
+        if t <= times[0]:
             return self._first
-        if t > times[-1]:
+        if t >= times[-1]:
             return self._last
-        i = min(bisect.bisect_right(times, t) - 1, len(self._derivatives) - 1)
-        tau = t - times[i]
-        x, y, z, yaw = self._derivatives[i]
-        h = _horner
-        return Reference((h(x[0], tau), h(y[0], tau), h(z[0], tau)),
-                         (h(x[1], tau), h(y[1], tau), h(z[1], tau)),
-                         (h(x[2], tau), h(y[2], tau), h(z[2], tau)),
-                         (h(x[3], tau), h(y[3], tau), h(z[3], tau)),
-                         (h(x[4], tau), h(y[4], tau), h(z[4], tau)),
-                         math.remainder(h(yaw[0], tau), math.tau), h(yaw[1], tau), h(yaw[2], tau))
+        i = min(bisect.bisect_right(times, t) - 1, len(times) - 2)
+        T = times[i + 1] - times[i]
+        tau = (t - times[i]) / T
+        s0, s1, s2, s3, s4 = (_horner(c, tau) for c in _SIGMA)
+        s1, s2, s3, s4 = s1 / T, s2 / T ** 2, s3 / T ** 3, s4 / T ** 4
+        (x0, y0, z0), (x1, y1, z1) = self.points[i], self.points[i + 1]
+        dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
+        psi0, dpsi = self.yaws[i], self.yaws[i + 1] - self.yaws[i]
+        return Reference((x0 + dx * s0, y0 + dy * s0, z0 + dz * s0),
+                         (dx * s1, dy * s1, dz * s1),
+                         (dx * s2, dy * s2, dz * s2),
+                         (dx * s3, dy * s3, dz * s3),
+                         (dx * s4, dy * s4, dz * s4),
+                         math.remainder(psi0 + dpsi * s0, math.tau), dpsi * s1, dpsi * s2)
+
+    def leg_at(self, t: float) -> str:
+        """The leg flown at t, named by its waypoints' labels."""
+        i = min(max(bisect.bisect_right(self.times, t) - 1, 0), len(self.times) - 2)
+        return f"{self.labels[i]} to {self.labels[i + 1]}"
+
+
+# --- the vehicle's envelope ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Envelope:
+    """What a mission may ask of the vehicle (m/s, m/s^2, m/s^3; z >= floor_m, m up from home)."""
+
+    xy_vel_max: float = 12.0      # MPC_XY_VEL_MAX
+    z_vel_max_up: float = 3.0     # MPC_Z_VEL_MAX_UP
+    z_vel_max_dn: float = 1.5     # MPC_Z_VEL_MAX_DN
+    acc_hor_max: float = 3.0      # MPC_ACC_HOR (and the tilt limit: g tan(GDN_TILT_MAX))
+    acc_up_max: float = 4.0       # MPC_ACC_UP_MAX
+    acc_down_max: float = 3.0     # MPC_ACC_DOWN_MAX
+    jerk_max: float = 4.0         # MPC_JERK_AUTO
+    floor_m: float = 0.0          # home's height: a mission below it flies into the ground
+
+    @classmethod
+    def from_params(cls, params) -> "Envelope":
+        """flightctl's mission limits (the MPC_ parameters, PX4's names and defaults), the
+        horizontal acceleration also within the tilt limit GDN_TILT_MAX."""
+        tilt = math.tan(float(params["GDN_TILT_MAX"])) * GRAVITY_MPS2
+        return cls(float(params["MPC_XY_VEL_MAX"]), float(params["MPC_Z_VEL_MAX_UP"]),
+                   float(params["MPC_Z_VEL_MAX_DN"]), min(float(params["MPC_ACC_HOR"]), tilt),
+                   float(params["MPC_ACC_UP_MAX"]), float(params["MPC_ACC_DOWN_MAX"]),
+                   float(params["MPC_JERK_AUTO"]))
+
+
+def check_envelope(trajectory, envelope: Envelope, step_s: float = 0.01) -> None:
+    """ValueError naming where ``trajectory`` leaves ``envelope``: for waypoints the leg (by its
+    waypoints' labels) from the analytic peaks, for any other trajectory the time of the first
+    sample beyond (sampled every ``step_s``)."""
+    e = envelope
+    if isinstance(trajectory, Waypoints):
+        for i, p in enumerate(trajectory.points):
+            if p[2] < e.floor_m - 1e-9:
+                raise ValueError(f"{trajectory.labels[i]}: z = {p[2]:g} m is below home (z = {e.floor_m:g})")
+        for i in range(len(trajectory.points) - 1):
+            v_xy, v_up, v_dn, a_xy, a_z, jerk = trajectory.leg_peaks(i)
+            where = f"{trajectory.labels[i]} to {trajectory.labels[i + 1]}"
+            for value, limit, what, name in (
+                    (v_xy, e.xy_vel_max, "horizontal speed", "MPC_XY_VEL_MAX"),
+                    (v_up, e.z_vel_max_up, "climb rate", "MPC_Z_VEL_MAX_UP"),
+                    (v_dn, e.z_vel_max_dn, "descent rate", "MPC_Z_VEL_MAX_DN"),
+                    (a_xy, e.acc_hor_max, "horizontal acceleration", "MPC_ACC_HOR (or the tilt limit)"),
+                    (a_z, min(e.acc_up_max, e.acc_down_max), "vertical acceleration", "MPC_ACC_UP_MAX/DOWN_MAX"),
+                    (jerk, e.jerk_max, "jerk", "MPC_JERK_AUTO")):
+                if value > limit * (1.0 + 1e-9):
+                    raise ValueError(f"{where}: peak {what} {value:.3g} exceeds {name} {limit:g} "
+                                     f"(give the leg more time)")
+        return
+    n = int(math.ceil(trajectory.duration / step_s))
+    for k in range(n + 1):
+        t = min(k * step_s, trajectory.duration)
+        r = trajectory.sample(t)
+        (vx, vy, vz), (ax, ay, az) = r.velocity, r.acceleration
+        problems = ((r.position[2] < e.floor_m - 1e-9, f"z = {r.position[2]:.3g} m is below home"),
+                    (math.hypot(vx, vy) > e.xy_vel_max, f"horizontal speed {math.hypot(vx, vy):.3g} m/s exceeds MPC_XY_VEL_MAX {e.xy_vel_max:g}"),
+                    (vz > e.z_vel_max_up, f"climb rate {vz:.3g} m/s exceeds MPC_Z_VEL_MAX_UP {e.z_vel_max_up:g}"),
+                    (-vz > e.z_vel_max_dn, f"descent rate {-vz:.3g} m/s exceeds MPC_Z_VEL_MAX_DN {e.z_vel_max_dn:g}"),
+                    (math.hypot(ax, ay) > e.acc_hor_max, f"horizontal acceleration {math.hypot(ax, ay):.3g} m/s^2 exceeds MPC_ACC_HOR (or the tilt limit) {e.acc_hor_max:.3g}"),
+                    (az > e.acc_up_max or -az > e.acc_down_max, f"vertical acceleration {az:.3g} m/s^2 beyond MPC_ACC_UP_MAX/DOWN_MAX"))
+        for bad, text in problems:
+            if bad:
+                raise ValueError(f"at t = {t:.2f} s: {text}")
 
 
 # --- loaders ----------------------------------------------------------------------------------
@@ -261,8 +279,8 @@ def load_waypoint_csv(path: str | PathLike) -> Waypoints:
     """CSV with header ``t,x,y,z`` or ``t,x,y,z,yaw`` (s, NWU m, rad); blank and ``#`` lines
     are skipped.  Errors raise ValueError as ``file:line: reason``."""
     name, header = str(path), None
-    times, positions, yaws = [], [], []
-    with open(path, encoding="utf-8") as file:
+    times, positions, yaws, labels = [], [], [], []
+    with open(path, encoding="utf-8-sig") as file:
         for line_number, line in enumerate(file, 1):
             text = line.strip()
             if not text or text.startswith("#"):
@@ -289,10 +307,13 @@ def load_waypoint_csv(path: str | PathLike) -> Waypoints:
             times.append(values[0])
             positions.append(values[1:4])
             yaws.append(values[4] if len(values) == 5 else 0.0)
+            labels.append(f"{name}:{line_number}")
     if header is None:
         raise ValueError(f"{name}: empty file, expected a header t,x,y,z[,yaw]")
+    if len(times) < 2:
+        raise ValueError(f"{name}: needs at least 2 waypoints, got {len(times)}")
     try:
-        return Waypoints(times, positions, yaws if len(header) == 5 else None)
+        return Waypoints(times, positions, yaws if len(header) == 5 else None, labels=labels)
     except ValueError as error:
         raise ValueError(f"{name}: {error}") from None
 
@@ -311,20 +332,31 @@ _NAV_WAYPOINT, _NAV_LAND, _NAV_TAKEOFF = 16, 21, 22
 _FRAME_GLOBAL, _FRAME_GLOBAL_RELATIVE_ALT = 0, 3
 
 
-def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0) -> Waypoints:
+def leg_time(distance_m: float, speed: float, envelope: "Envelope") -> float:
+    """The shortest time (s, at least 1) of a rest-to-rest leg of ``distance_m`` whose peaks stay
+    within ``speed`` (m/s) and the envelope's acceleration and jerk (:data:`SIGMA_PEAKS`)."""
+    d = abs(distance_m)
+    return max(1.0, SIGMA_PEAKS[1] * d / speed, math.sqrt(SIGMA_PEAKS[2] * d / min(
+        envelope.acc_hor_max, envelope.acc_up_max, envelope.acc_down_max)), (SIGMA_PEAKS[3] * d / envelope.jerk_max) ** (1 / 3))
+
+
+def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
+                  envelope: "Envelope | None" = None) -> Waypoints:
     """QGroundControl ``.plan`` mission as Waypoints, starting on the ground at home at t = 0.
 
     Items: SimpleItem with command 16 NAV_WAYPOINT, 22 NAV_TAKEOFF (climb vertically, then go to
     its lat/lon if given) or 21 NAV_LAND (go to its lat/lon at the current height, then descend to
     z = 0); params[4..6] = lat, lon (deg; null = stay), alt (m above home; frame 0 = AMSL, minus
     home's altitude).  Lat/lon become north/west metres about plannedHomePosition (flat earth,
-    see north_west_m).  Each leg takes distance / cruise_speed (m/s), at least 1 s."""
+    see north_west_m).  Each leg is a straight rest-to-rest leg (:class:`Waypoints`) whose peak
+    speed is cruise_speed (m/s), slower where the envelope's acceleration or jerk asks for it,
+    and at least 1 s long (:func:`leg_time`)."""
     name = str(path)
     cruise_speed = _finite("cruise_speed", cruise_speed)
     if cruise_speed <= 0.0:
         raise ValueError(f"{name}: cruise_speed must be > 0 m/s, got {cruise_speed}")
     try:
-        with open(path, encoding="utf-8") as file:
+        with open(path, encoding="utf-8-sig") as file:
             plan = json.load(file)
     except json.JSONDecodeError as error:
         raise ValueError(f"{name}: not JSON ({error})") from None
@@ -336,13 +368,16 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0) -> Waypoints:
     except (KeyError, TypeError, ValueError, IndexError) as error:
         raise ValueError(f"{name}: missing or malformed mission.items / "
                          f"mission.plannedHomePosition ({error!r})") from None
-    times, points = [0.0], [(0.0, 0.0, 0.0)]
+    times, points, labels = [0.0], [(0.0, 0.0, 0.0)], [f"{name}: home"]
+    envelope = envelope or Envelope()
+    where = ""
 
     def go_to(point: Vec3) -> None:
         distance = math.dist(points[-1], point)
         if distance > 1e-6:
-            times.append(times[-1] + max(1.0, distance / cruise_speed))
+            times.append(times[-1] + leg_time(distance, cruise_speed, envelope))
             points.append(point)
+            labels.append(where)
 
     for number, item in enumerate(items, 1):
         where = f"{name}: mission item {number}"
@@ -375,10 +410,9 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0) -> Waypoints:
             go_to((north, west, 0.0))
         else:
             go_to((north, west, alt))
-    try:
-        return Waypoints(times, points)
-    except ValueError as error:
-        raise ValueError(f"{name}: {error}") from None
+    if len(points) < 2:
+        raise ValueError(f"{name}: the mission goes nowhere from home")
+    return Waypoints(times, points, labels=labels)
 
 
 TRAJECTORIES = ("paper", "hover", "step")  # plus any path ending in .csv or .plan

@@ -36,14 +36,15 @@ class Transport(Protocol):
         """State samples (flightctl.messages.StateSample) newer than ``last_time_usec`` with their
         receipt stamps (ns), oldest first; waits at most ``timeout`` s (busy-polling ``spin`` s)."""
 
-    def send_step(self, time_usec: int, reference, commands, armed: bool) -> None:
-        """The answer to the sample of ``time_usec``: the reference and the rotor commands."""
+    def send_step(self, time_usec: int, reference, commands, armed: bool, landing: bool = False) -> None:
+        """The answer to the sample of ``time_usec``: the reference (``landing``: its height is a
+        push into the ground, not a place) and the rotor commands."""
 
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
         """Rotor commands outside a step (failsafe thrust, motors to zero now)."""
 
-    def heartbeat(self, armed: bool, custom_mode: int) -> None:
-        """Our HEARTBEAT on the vehicle link (nothing to do in process)."""
+    def heartbeat(self, mode, armed: bool) -> None:
+        """Our HEARTBEAT on the vehicle link for flight mode ``mode`` (nothing to do in process)."""
 
     def counters(self) -> dict:
         """What the transport counted, for the summary."""

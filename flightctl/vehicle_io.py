@@ -91,11 +91,13 @@ class MavlinkVehicle:
             self.stale_samples += 1
 
     # --- out ------------------------------------------------------------------------------------
-    def send_step(self, time_usec: int, reference, commands, armed: bool) -> None:
-        """The reference first, so a lockstep simulator scores the step against it, then the command."""
+    def send_step(self, time_usec: int, reference, commands, armed: bool, landing: bool = False) -> None:
+        """The reference first, so a lockstep simulator scores the step against it (not while
+        landing: its z is then a push into the ground), then the command."""
         position, velocity, acceleration = messages.target_fields(reference)
+        mask = messages.TARGET_TYPE_MASK_LANDING if landing else messages.TARGET_TYPE_MASK_PVA
         target = self.link.mav.position_target_local_ned_encode(
-            time_usec // 1000, messages.MAV_FRAME_LOCAL_NED, messages.TARGET_TYPE_MASK_PVA,
+            time_usec // 1000, messages.MAV_FRAME_LOCAL_NED, mask,
             *position, *velocity, *acceleration, 0.0, 0.0)
         self.send_command(time_usec, commands, armed, target)
 
@@ -109,10 +111,9 @@ class MavlinkVehicle:
         self.link.send_batch(batch)  # one datagram
         self._last_answer = (time_usec, time.monotonic(), batch)
 
-    def heartbeat(self, armed: bool, custom_mode: int) -> None:
-        base_mode = messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (messages.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-        self.link.send(self.link.mav.heartbeat_encode(2, 0, base_mode, custom_mode,
-                                                      4 if armed else 3))  # QUADROTOR, GENERIC, ACTIVE/STANDBY
+    def heartbeat(self, mode, armed: bool) -> None:
+        """Our HEARTBEAT (flightctl.messages.heartbeat_fields: PX4's mode encoding, CRITICAL in failsafe)."""
+        self.link.send(self.link.mav.heartbeat_encode(*messages.heartbeat_fields(mode, armed)))
 
     def counters(self) -> dict:
         return {"stale_samples": self.stale_samples, "resent_answers": self.resent_answers,

@@ -14,15 +14,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
 import time
 
+from flightctl import cli_args
 from flightctl.link import LinkError, MavLink
 from flightctl.signing import load_signing_key
 from flightctl.params import ParamError, ParamSet
-from flightctl.trajectory import PaperTrajectory
+from flightctl.trajectory import make_trajectory
 
 from .endpoint import EndpointConfig, VehicleEndpoint
 from .param_decls import WIND_CODES, default_sim_params, sensor_preset_params
@@ -46,24 +48,27 @@ def build_parser() -> argparse.ArgumentParser:
                "closed / port taken, 2 bad option or parameter file.  "
                "'sim_bridge params --help': the simulator's parameters at a desk (list, show, check, diff, export).")
     link = ap.add_mutually_exclusive_group()
-    link.add_argument("--udp", type=int, nargs="?", const=DEFAULT_UDP_PORT, metavar="PORT",
+    link.add_argument("--udp", type=cli_args.port, nargs="?", const=DEFAULT_UDP_PORT, metavar="PORT",
                       help=f"bind UDP {HOST}:PORT and answer the controller that sends first "
                            f"(default: UDP {DEFAULT_UDP_PORT})")
-    link.add_argument("--tcp", type=int, nargs="?", const=DEFAULT_TCP_PORT, metavar="PORT",
+    link.add_argument("--tcp", type=cli_args.port, nargs="?", const=DEFAULT_TCP_PORT, metavar="PORT",
                       help=f"be the TCP server on {HOST}:PORT, as PX4 SITL expects (default port "
                            f"{DEFAULT_TCP_PORT})")
     ap.add_argument("--lockstep", action="store_true",
                     help="simulate sample k only when its HIL_ACTUATOR_CONTROLS (time_usec = the "
                          "sample's) arrives; deterministic, as fast as both sides allow")
-    ap.add_argument("--rate", type=float, metavar="HZ",
+    ap.add_argument("--rate", type=cli_args.positive, metavar="HZ",
                     help="sensor/command rate, a divisor of SIM_RATE_HZ (default 1000 in real "
                          "time, 250 in lockstep)")
-    ap.add_argument("--timeout", type=float, default=5.0, metavar="S",
+    ap.add_argument("--timeout", type=cli_args.positive, default=5.0, metavar="S",
                     help="wall seconds without a command before the controller is reported lost "
                          "(default 5)")
     ap.add_argument("--start", choices=STARTS, default="air",
-                    help="air: in trim on the paper's reference at t = 0 (default); ground: "
-                         "resting level at z = 0 below it")
+                    help="air: in trim on the mission's first point (default); ground: resting level "
+                         "at z = 0 below it")
+    ap.add_argument("--start-mission", default="paper", metavar="MISSION",
+                    help="the mission whose first point the vehicle starts at: paper (default), hover, "
+                         "step, or a waypoint .csv / QGC .plan file (flightctl --with-sim passes its own)")
     ap.add_argument("--frame", choices=tuple(FRAME_CODES),
                     help="rotor geometry and wire order (SIM_FRAME): plus (the paper's) or x (PX4 quad-X)")
     ap.add_argument("--wind", choices=tuple(WIND_CODES),
@@ -73,14 +78,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sensors", choices=("ideal", "light", "typical"),
                     help="measurement model of an estimator's output (SIM_EP_*, SIM_GYR_*, SIM_SNS_DELAY; "
                          "default: as the parameters say, ideal)")
-    ap.add_argument("--seed", type=int, metavar="N", help="seed of every random process (SIM_SEED)")
-    ap.add_argument("--duration", type=float, default=50.0, metavar="S",
-                    help="simulated seconds to fly (default 50, the paper's flight)")
+    ap.add_argument("--seed", type=cli_args.count, metavar="N", help="seed of every random process (SIM_SEED)")
+    ap.add_argument("--duration", type=cli_args.non_negative, default=50.0, metavar="S",
+                    help="simulated seconds to fly (default 50, the paper's flight; 0: no limit)")
     ap.add_argument("--params", metavar="FILE",
                     help="sim_bridge parameter file (.params), applied before the options above")
     ap.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON to PATH")
     ap.add_argument("--log", metavar="DIR", help="record the link as a .tlog in DIR")
-    ap.add_argument("--gcs", type=int, metavar="PORT",
+    ap.add_argument("--gcs", type=cli_args.port, metavar="PORT",
                     help="the simulator's own parameter port (UDP, MAVLink parameter protocol; off by default)")
     ap.add_argument("--bind", default=HOST, metavar="ADDR", help=f"address both ports bind (default {HOST})")
     ap.add_argument("--signing-key", metavar="FILE",
@@ -90,15 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def sim_params_from_args(args) -> dict:
-    """Defaults, then the file, then the options; ParamError (file:line) on any bad value."""
-    return sim_param_set_from_args(args).as_dict()
-
-
 def sim_param_set_from_args(args) -> ParamSet:
     ps = default_sim_params()
     if args.params:
-        ps.load(args.params)
+        ps.load(args.params, compid=COMPONENT_ID)
     overrides = {}
     if args.wind is not None:
         overrides["SIM_WIND"] = WIND_CODES[args.wind]
@@ -160,18 +160,22 @@ def main(argv=None) -> int:
 
     info = (lambda text: None) if args.quiet else say
     rate = args.rate if args.rate is not None else (250.0 if args.lockstep else 1000.0)
-    if not (args.duration > 0 and args.timeout > 0 and rate > 0):
-        say("error: --duration, --timeout and --rate must be positive")
-        return 2
     try:
+        if args.summary_json:
+            cli_args.check_output_file("--summary-json", args.summary_json)
+        if args.log:
+            cli_args.check_output_dir("--log", args.log)
+        if args.params:
+            cli_args.check_input_file("--params", args.params)
         param_set = sim_param_set_from_args(args)
         params = param_set.as_dict()
         divider = control_divider(float(params["SIM_RATE_HZ"]), rate)
         key = load_signing_key(args.signing_key) if args.signing_key else None
-    except (ParamError, ValueError, LinkError) as exc:
+        first = make_trajectory(args.start_mission).sample(0.0)
+    except (ParamError, ValueError, LinkError, OSError) as exc:
         say(f"error: {exc}")
         return 2
-    sim = Simulation(params, initial_state(args.start, PaperTrajectory().sample(0.0)))
+    sim = Simulation(params, initial_state(args.start, first))
     gcs = None
     try:
         link = open_link(args)
@@ -194,7 +198,7 @@ def main(argv=None) -> int:
             path = os.path.join(args.log, time.strftime(f"{PROG}-%Y%m%d-%H%M%S.tlog"))
             link.open_tlog(path)
             info(f"logging the link to {path}")
-        config = EndpointConfig(rate, divider, args.duration, args.lockstep, args.timeout,
+        config = EndpointConfig(rate, divider, args.duration or math.inf, args.lockstep, args.timeout,
                                 float(params["SIM_CMD_LOSS_T"]), float(params["SIM_SPIN_US"]) * 1e-6)
         endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info, gcs=gcs)
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -212,8 +216,7 @@ def main(argv=None) -> int:
     summary = endpoint.summary(end)
     print(format_summary(summary), flush=True)
     if args.summary_json:
-        with open(args.summary_json, "w", encoding="utf-8") as f:
-            json.dump(summary, f, indent=2)
+        cli_args.write_text_atomically(args.summary_json, json.dumps(summary, indent=2))
     return 0 if end in ("completed", "interrupted") else 1
 
 

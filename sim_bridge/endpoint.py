@@ -22,7 +22,8 @@ RESEND_INTERVAL_S), so one lost datagram delays a lockstep run instead of stalli
 
 Scoring: at every simulated sample that has a target, the error is the true position at the sample
 minus the latest POSITION_TARGET_LOCAL_NED received (a controller sends the target before the
-command of the same sample; the whole received batch is read before the command is applied).
+command of the same sample; the whole received batch is read before the command is applied); a
+target with its position ignored (flightctl's while landing) scores nothing until the next one.
 """
 from __future__ import annotations
 
@@ -80,7 +81,8 @@ class VehicleEndpoint:
         self._progress = progress
         physics_hz = 1.0 / sim.dt
         self._period_us = config.divider * 1_000_000 / physics_hz
-        self.n_samples = int(round(config.duration_s * config.rate_hz))
+        self.n_samples = (int(round(config.duration_s * config.rate_hz)) if math.isfinite(config.duration_s)
+                          else math.inf)  # no limit: the controller ends the run
         self.k = 0                        # index of the sample the vehicle is at
         self._sample_msgs: list = []
         self._next_gps_us = self._next_heartbeat_us = self._next_progress_us = 0
@@ -278,9 +280,10 @@ class VehicleEndpoint:
                     self._sent_ns = None
                 self._on_command(msg)
             elif msg_id == _ID_TARGET:
-                if (msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
-                        and not msg.type_mask & _POSITION_IGNORED):
-                    self._target_nwu = vec_ned_to_nwu((msg.x, msg.y, msg.z))
+                if msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED:
+                    # a target whose position is ignored (a landing's push into the ground) is not scored
+                    self._target_nwu = (None if msg.type_mask & _POSITION_IGNORED
+                                        else vec_ned_to_nwu((msg.x, msg.y, msg.z)))
                     self.targets += 1
 
     def _on_command(self, msg) -> None:

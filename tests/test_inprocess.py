@@ -99,7 +99,7 @@ class _Freeze:
     def __init__(self):
         self.rows = []
 
-    def write_step(self, t, sample, out, controller, commands, latency_us):
+    def write_step(self, t, sample, out, controller, commands, latency_us, mode):
         self.rows.append((t, sample.measurement.position[2], controller.status().inner.weight_norm))
 
 

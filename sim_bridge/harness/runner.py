@@ -23,6 +23,8 @@ from flightctl.control.model import AttitudeAltitudeModel, nominal_vehicle_from_
 from flightctl.control.px4_pid import Px4CascadedPid
 from flightctl.control.quad import QuadController, translational_divider
 from flightctl.loop import FlightLoop, LoopOptions
+from flightctl.missions import TAKEOFF_TIME_S
+from flightctl.modes import SCORED
 from flightctl.param_decls import default_params
 from flightctl.rotations import quat_to_euler
 
@@ -32,6 +34,7 @@ from .transport import InProcessVehicle
 
 DIVERGENCE_POSITION_ERROR_M = 5.0
 CONTROLLERS = ("ndo", "px4_pid")
+AFTER_MISSION_S = 30.0  # without a duration, the simulation ends this long after the mission (a hold never ends)
 
 
 def make_controller(kind, controller_params: dict, px4_gains: str = "tuned"):
@@ -92,14 +95,18 @@ def validated(values, param_set) -> dict:
 def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float | None = None,
                duration: float | None = None, record: bool = False, start: str = "air",
                progress=None, wind_options: dict | None = None,
-               initial_offset=None, controller="ndo", px4_gains: str = "tuned", observers=()) -> FlightResult:
+               initial_offset=None, controller="ndo", px4_gains: str = "tuned", observers=(),
+               then: str = "hold") -> FlightResult:
     """Fly the mission ``trajectory`` with the controller of ``controller_params`` on the
     simulator of ``sim_params`` through flightctl's flight loop, and score it (eq 36 RMSE of
     position and of xi over the flight, of the true plant state against the references).
 
     ``start``: "air" (in trim on the mission's first point, armed in flight) or "ground" (at rest
     below it: the loop arms, takes off, flies the mission).  ``duration`` (s) ends the simulation
-    after that long (None: when the flight loop ends it, the mission flown).  ``controller``:
+    after that long; None flies until the flight loop ends the flight (a mission that ends on the
+    ground lands and disarms), at most AFTER_MISSION_S after the mission (one that ends in the
+    air holds).  The scores are over the planned flight (takeoff and mission), as flightctl's.
+    ``then``: what a mission ending in the air does ("hold" or "land").  ``controller``:
     "ndo" (default), "px4_pid" (with the gain preset ``px4_gains``) or a factory, see
     :func:`make_controller`.  ``wind_options`` go to the wind model of ``SIM_WIND``
     (:func:`sim_bridge.wind.make_wind`); ``initial_offset`` (m, NWU) is added to the trim start's
@@ -120,11 +127,13 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     sim = Simulation(sim_params, initial_state=initial, wind_options=wind_options)
     divider = control_divider(1.0 / sim.dt, rate)
     dt = divider * sim.dt
-    n_samples = None if duration is None else int(round(duration / dt))
+    if duration is None:
+        duration = trajectory.duration + (TAKEOFF_TIME_S if start == "ground" else 0.0) + AFTER_MISSION_S
+    n_samples = int(round(duration / dt))
     transport = InProcessVehicle(sim, divider, n_samples, progress=progress)
     score = _TruthScore(transport, controller_params, record)
     loop = FlightLoop(transport, controller_params, trajectory,
-                      LoopOptions(lockstep=True, rate_hz=rate, quiet=True, prepare=False),
+                      LoopOptions(lockstep=True, rate_hz=rate, quiet=True, then=then),
                       observers=[score, *observers],
                       controller_factory=lambda params: make_controller(controller, params, px4_gains))
     summary = loop.run()
@@ -144,7 +153,9 @@ class _TruthScore:
         self._last_thrusts = None
         self.recorder = _Recorder(controller_params) if record else None
 
-    def write_step(self, t, sample, out, controller, commands, latency_us) -> None:
+    def write_step(self, t, sample, out, controller, commands, latency_us, mode) -> None:
+        if mode not in SCORED:
+            return  # the planned flight only (takeoff, mission), as flightctl scores
         plant = self.transport.sim.plant
         xi_des = out.attitude_reference.xi
         state = plant.state

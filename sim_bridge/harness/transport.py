@@ -108,7 +108,7 @@ class InProcessVehicle:
         return ((sample, time.monotonic_ns()),)
 
     # --- commands -------------------------------------------------------------------------------
-    def send_step(self, time_usec: int, reference, commands, armed: bool) -> None:
+    def send_step(self, time_usec: int, reference, commands, armed: bool, landing: bool = False) -> None:
         self.send_command(time_usec, commands, armed)
 
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
@@ -130,7 +130,7 @@ class InProcessVehicle:
             self.saturated += 1
         self._pending = rotor
 
-    def heartbeat(self, armed: bool, custom_mode: int) -> None:
+    def heartbeat(self, mode, armed: bool) -> None:
         pass
 
     def counters(self) -> dict:
