@@ -58,3 +58,64 @@ def rotor_command(thrust_n: float, thrust_max_n: float) -> float:
 def rotor_thrust(command: float, thrust_max_n: float) -> float:
     """The inverse of :func:`rotor_command`: T = T_max u^2 for u in [0, 1]."""
     return thrust_max_n * command * command
+
+
+MOTOR_CURVES = ("quadratic", "rotor_speed")
+
+
+@dataclass(frozen=True, slots=True)
+class MotorCurve:
+    """The normalised command u in [0, 1] and the thrust of one rotor (docs/mavlink.md, "Motor
+    command").
+
+    ``quadratic`` (MOT_CURVE 0, the default): T = T_max u^2 (:func:`rotor_command`,
+    :func:`rotor_thrust`, bit for bit).  ``rotor_speed`` (MOT_CURVE 1, Gazebo's motor model as
+    PX4 SITL drives it): the rotor speed is affine in the command, omega = slope u + offset
+    (Gazebo iris: 1000 u + 100 rad/s, armed), and T = k omega^2 (k = 5.84e-6 N/(rad/s)^2); so
+    u = (sqrt(T / k) - offset) / slope, clipped to [0, 1], and T_max = k (slope + offset)^2.
+    """
+
+    thrust_max: float
+    kind: str = "quadratic"
+    omega_slope: float = 0.0      # rad/s per unit command
+    omega_offset: float = 0.0     # rad/s at u = 0 (armed)
+    thrust_coeff: float = 0.0     # N / (rad/s)^2
+
+    def __post_init__(self) -> None:
+        if self.kind not in MOTOR_CURVES:
+            raise ValueError(f"motor curve must be one of {MOTOR_CURVES}, not {self.kind!r}")
+        if self.kind == "rotor_speed" and not (self.omega_slope > 0.0 and self.thrust_coeff > 0.0
+                                                and self.omega_offset >= 0.0):
+            raise ValueError("rotor_speed motor curve needs slope > 0, k > 0 and offset >= 0")
+
+    def command(self, thrust_n: float) -> float:
+        """u for a thrust (N), clipped to [0, 1]; a non-finite or negative thrust gives 0."""
+        if self.kind == "quadratic":
+            return rotor_command(thrust_n, self.thrust_max)
+        if not thrust_n > 0.0:  # also NaN
+            return 0.0
+        u = (math.sqrt(thrust_n / self.thrust_coeff) - self.omega_offset) / self.omega_slope
+        if u >= 1.0:
+            return 1.0
+        return u if u > 0.0 else 0.0
+
+    def thrust(self, command: float) -> float:
+        """The thrust (N) of a command u in [0, 1] (armed)."""
+        if self.kind == "quadratic":
+            return rotor_thrust(command, self.thrust_max)
+        omega = self.omega_slope * command + self.omega_offset
+        return self.thrust_coeff * omega * omega
+
+
+def motor_curve_from_params(params) -> MotorCurve:
+    """flightctl's motor curve from its MOT_ parameters (MOT_CURVE, MOT_T_MAX, MOT_W_SLOPE,
+    MOT_W_OFS, MOT_K_T).  The rotor-speed curve's T_max is k (slope + offset)^2: MOT_T_MAX
+    is then not used for the curve (set it to that value so the thrust clamps agree)."""
+    try:
+        kind = MOTOR_CURVES[int(params["MOT_CURVE"])]
+    except KeyError:  # a parameter mapping from before MOT_CURVE: the default curve
+        kind = "quadratic"
+    if kind == "quadratic":
+        return MotorCurve(float(params["MOT_T_MAX"]))
+    slope, offset, k = float(params["MOT_W_SLOPE"]), float(params["MOT_W_OFS"]), float(params["MOT_K_T"])
+    return MotorCurve(k * (slope + offset) ** 2, kind, slope, offset, k)

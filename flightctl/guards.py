@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.control.types import measurement_problem
-from flightctl.geometry import rotor_command
+from flightctl.geometry import motor_curve_from_params
 
 POSITION_LIMIT_M = 1.0e5      # farther from the local origin than any flight of this vehicle
 VELOCITY_LIMIT_MPS = 100.0    # faster than any flight of this vehicle
@@ -141,4 +141,4 @@ def hover_commands(params, fraction: float = 1.0, n_rotors: int = 4) -> list[flo
     """Equal rotor commands giving ``fraction`` of the nominal hover thrust (VEH_MASS g in total):
     zero torque, so the vehicle keeps the attitude it had (there is no state to correct it with)."""
     thrust = fraction * float(params["VEH_MASS"]) * GRAVITY_MPS2 / n_rotors
-    return [rotor_command(thrust, float(params["MOT_T_MAX"]))] * n_rotors
+    return [motor_curve_from_params(params).command(thrust)] * n_rotors

@@ -102,6 +102,17 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _real("MOT_T_MAX", 4.0, 0.1, 100.0, "N", "Thrust of one rotor at full command (T = T_max u^2)"),
     _int("MOT_FRAME", 0, 0, 1, "-", "Rotor geometry and wire order: 0 plus (paper), 1 PX4 quad-X",
          reboot=True),
+    _int("MOT_CURVE", 0, 0, 1, "-", "Motor curve: 0 T = MOT_T_MAX u^2, 1 rotor speed affine in u (Gazebo)",
+         "1: omega = MOT_W_SLOPE u + MOT_W_OFS and T = MOT_K_T omega^2, the motor model of Gazebo's"
+         " iris as PX4 SITL drives it (omega = 1000 u + 100 rad/s, k = 5.84e-6 N/(rad/s)^2); set"
+         " MOT_T_MAX to MOT_K_T (MOT_W_SLOPE + MOT_W_OFS)^2 so the thrust clamps agree.",
+         reboot=True),
+    _real("MOT_W_SLOPE", 1000.0, 1.0, 100000.0, "rad/s", "Rotor speed per unit command (MOT_CURVE 1)",
+          reboot=True),
+    _real("MOT_W_OFS", 100.0, 0.0, 100000.0, "rad/s", "Rotor speed at zero command, armed (MOT_CURVE 1)",
+          reboot=True),
+    _real("MOT_K_T", 5.84e-6, 1e-9, 1.0, "N/(rad/s)^2", "Rotor thrust coefficient k, T = k omega^2 (MOT_CURVE 1)",
+          reboot=True),
     # --- LOOP: rates ------------------------------------------------------------------------
     _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",
           "The rate the controller is stepped at.  flightctl sets it to the rate it flies (--rate, or"

@@ -14,25 +14,65 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
 import time
+from types import SimpleNamespace
 
+from flightctl.frames import PX4_SITL_HOME, Home
 from flightctl.link import LinkError, MavLink
 from flightctl.signing import load_signing_key
 from flightctl.params import ParamError, ParamSet
 from flightctl.trajectory import PaperTrajectory
 
 from .endpoint import EndpointConfig, VehicleEndpoint
-from .param_decls import WIND_CODES, default_sim_params, sensor_preset_params
+from .param_decls import SENSOR_PRESETS, VEHICLES, WIND_CODES, default_sim_params, sensor_preset_params
 from .simulation import STARTS, Simulation, control_divider, initial_state
 
 PROG = "sim_bridge"
 DEFAULT_UDP_PORT, DEFAULT_TCP_PORT = 14550, 4560
 FRAME_CODES = {"plus": 0, "x": 1}
-SYSTEM_ID, COMPONENT_ID, CONTROLLER_SYSID = 1, 200, 1
+SYSTEM_ID, COMPONENT_ID = 1, 200
+CONTROLLER_SYSID = None  # any autopilot system id (PX4 instance n is 1 + n); the link locks onto the first
 HOST = "127.0.0.1"
+# per vehicle profile: (rate Hz in real time, in lockstep, start, duration s, timeout s)
+PROFILE_DEFAULTS = {"paper": (1000.0, 250.0, "air", 50.0, 5.0),
+                    "iris": (250.0, 250.0, "ground", math.inf, 30.0)}
+
+
+class CliError(Exception):
+    """A bad option: one line on stderr, exit status 2."""
+
+
+def parse_home(text: str) -> Home:
+    """'LAT,LON,ALT' (degrees, degrees, metres AMSL) -> Home; CliError on anything else."""
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(x) for x in parts)
+    except ValueError:
+        raise CliError(f"--home wants LAT,LON,ALT (degrees, degrees, metres AMSL), not {text!r}") from None
+    if not (-89.0 <= lat <= 89.0 and -180.0 <= lon <= 180.0 and -500.0 <= alt <= 9000.0):
+        raise CliError(f"--home {text!r} is out of range (lat -89..89, lon -180..180, alt -500..9000 m)")
+    return Home(lat, lon, alt)
+
+
+def home_from(args, environ=None) -> Home:
+    """--home, else PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT when set (as PX4 SITL reads them),
+    else PX4 SITL's default home."""
+    if args.home:
+        return parse_home(args.home)
+    env = os.environ if environ is None else environ
+    if any(env.get(k) for k in ("PX4_HOME_LAT", "PX4_HOME_LON", "PX4_HOME_ALT")):
+        d = PX4_SITL_HOME
+        text = ",".join(env.get(k) or str(v) for k, v in (("PX4_HOME_LAT", d.lat_deg), ("PX4_HOME_LON", d.lon_deg),
+                                                           ("PX4_HOME_ALT", d.alt_m)))
+        try:
+            return parse_home(text)
+        except CliError as exc:
+            raise CliError(f"PX4_HOME_LAT/LON/ALT: {exc}") from None
+    return PX4_SITL_HOME
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,33 +89,47 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--udp", type=int, nargs="?", const=DEFAULT_UDP_PORT, metavar="PORT",
                       help=f"bind UDP {HOST}:PORT and answer the controller that sends first "
                            f"(default: UDP {DEFAULT_UDP_PORT})")
-    link.add_argument("--tcp", type=int, nargs="?", const=DEFAULT_TCP_PORT, metavar="PORT",
+    link.add_argument("--tcp", type=int, nargs="?", const=-1, metavar="PORT",
                       help=f"be the TCP server on {HOST}:PORT, as PX4 SITL expects (default port "
-                           f"{DEFAULT_TCP_PORT})")
+                           f"{DEFAULT_TCP_PORT} + --instance)")
+    ap.add_argument("--instance", type=int, default=0, metavar="N",
+                    help="PX4 SITL instance N: TCP port 4560 + N when --tcp has no port (PX4 instance N "
+                         "connects there as system 1 + N; any system id is accepted)")
+    ap.add_argument("--vehicle", choices=tuple(VEHICLES), default="paper",
+                    help="vehicle profile, applied before --params: paper (the paper's vehicle, airborne "
+                         "start, 50 s; default) or iris (Gazebo's iris as PX4 SITL flies it: "
+                         "params/sim_iris.params, ground start, no duration limit, 250 Hz)")
+    ap.add_argument("--home", metavar="LAT,LON,ALT",
+                    help="the local frame's origin (degrees, degrees, metres AMSL); default "
+                         "PX4_HOME_LAT/LON/ALT when set, else PX4 SITL's home (47.397742, 8.545594, 488)")
     ap.add_argument("--lockstep", action="store_true",
-                    help="simulate sample k only when its HIL_ACTUATOR_CONTROLS (time_usec = the "
-                         "sample's) arrives; deterministic, as fast as both sides allow")
+                    help="lockstep from the first HIL_ACTUATOR_CONTROLS with the lockstep flag: a sample is "
+                         "simulated when its command (time_usec at or after the sample's) arrives, or after "
+                         "SIM_LOCKSTEP_T with the last command (counted); deterministic with flightctl")
     ap.add_argument("--rate", type=float, metavar="HZ",
                     help="sensor/command rate, a divisor of SIM_RATE_HZ (default 1000 in real "
-                         "time, 250 in lockstep)")
-    ap.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                         "time, 250 in lockstep; iris 250)")
+    ap.add_argument("--timeout", type=float, metavar="S",
                     help="wall seconds without a command before the controller is reported lost "
-                         "(default 5)")
-    ap.add_argument("--start", choices=STARTS, default="air",
-                    help="air: in trim on the paper's reference at t = 0 (default); ground: "
-                         "resting level at z = 0 below it")
+                         "(default 5; iris 30: PX4 boots before its first command)")
+    ap.add_argument("--start", choices=STARTS,
+                    help="air: in trim on the paper's reference at t = 0 (paper default); ground: "
+                         "resting level at z = 0 below it (iris default: at the home)")
     ap.add_argument("--frame", choices=tuple(FRAME_CODES),
                     help="rotor geometry and wire order (SIM_FRAME): plus (the paper's) or x (PX4 quad-X)")
     ap.add_argument("--wind", choices=tuple(WIND_CODES),
                     help="wind model (SIM_WIND; default paper, the shear wind of eq 37)")
     ap.add_argument("--noise", action="store_true",
                     help="band-limited white process noise on the accelerations (SIM_NOISE_EN=1)")
-    ap.add_argument("--sensors", choices=("ideal", "light", "typical"),
-                    help="measurement model of an estimator's output (SIM_EP_*, SIM_GYR_*, SIM_SNS_DELAY; "
-                         "default: as the parameters say, ideal)")
+    ap.add_argument("--sensors", choices=SENSOR_PRESETS,
+                    help="ideal, light, typical: an estimator's output in ODOMETRY (SIM_EP_*, SIM_GYR_*, "
+                         "SIM_SNS_DELAY; what flightctl flies on); raw (Gazebo's iris sensors), raw-light (a "
+                         "better IMU and GPS): raw sensors in HIL_SENSOR / HIL_GPS, each at its own rate, "
+                         "ODOMETRY off (what PX4 flies on).  Default: as the parameters say (ideal)")
     ap.add_argument("--seed", type=int, metavar="N", help="seed of every random process (SIM_SEED)")
-    ap.add_argument("--duration", type=float, default=50.0, metavar="S",
-                    help="simulated seconds to fly (default 50, the paper's flight)")
+    ap.add_argument("--duration", type=float, metavar="S",
+                    help="simulated seconds to fly from the first command (default 50, the paper's flight; "
+                         "iris: no limit; 0: no limit)")
     ap.add_argument("--params", metavar="FILE",
                     help="sim_bridge parameter file (.params), applied before the options above")
     ap.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON to PATH")
@@ -97,6 +151,7 @@ def sim_params_from_args(args) -> dict:
 
 def sim_param_set_from_args(args) -> ParamSet:
     ps = default_sim_params()
+    ps.update(VEHICLES[getattr(args, "vehicle", "paper")])
     if args.params:
         ps.load(args.params)
     overrides = {}
@@ -118,7 +173,8 @@ def open_link(args) -> MavLink:
     kw = dict(expected_sysid=CONTROLLER_SYSID, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
     host = getattr(args, "bind", HOST)
     if args.tcp is not None:
-        return MavLink.tcp_server(args.tcp, host, **kw)
+        port = args.tcp if args.tcp >= 0 else DEFAULT_TCP_PORT + getattr(args, "instance", 0)
+        return MavLink.tcp_server(port, host, **kw)
     return MavLink.udp_server(DEFAULT_UDP_PORT if args.udp is None else args.udp, host, **kw)
 
 
@@ -134,8 +190,12 @@ def format_summary(s: dict) -> str:
                  f"t = {td['time_s']:.3f} s, {td['vertical_speed_mps']:.3f} m/s down, "
                  f"{td['horizontal_speed_mps']:.3f} m/s horizontal"))
     rows.append(("saturation fraction", f"{s['saturation_fraction']:.4f}"))
-    rows.append(("missed deadlines", "n/a (lockstep)" if s["missed_deadlines"] is None
+    rows.append(("freewheeling", f"{s['freewheel_samples']} samples before the first command"))
+    rows.append(("missed deadlines", f"n/a (lockstep; {s['lockstep_timeouts']} bounded waits ran out)"
+                 if s["missed_deadlines"] is None
                  else f"{s['missed_deadlines']} (schedule slips {s['schedule_slips']})"))
+    if s.get("autopilot"):
+        rows.append(("autopilot", f"system {s['autopilot']['sysid']} component {s['autopilot']['compid']}"))
     rows.append(("commands", ", ".join(f"{k} {v}" for k, v in s["commands"].items())))
     dropped = {k: v for k, v in s["dropped_packets"].items() if v}
     rows.append(("dropped packets", ", ".join(f"{k} {v}" for k, v in dropped.items()) or "none"))
@@ -159,19 +219,35 @@ def main(argv=None) -> int:
         print(f"{PROG}: {text}", file=sys.stderr, flush=True)
 
     info = (lambda text: None) if args.quiet else say
-    rate = args.rate if args.rate is not None else (250.0 if args.lockstep else 1000.0)
-    if not (args.duration > 0 and args.timeout > 0 and rate > 0):
+    rt_rate, ls_rate, start, duration, timeout = PROFILE_DEFAULTS[args.vehicle]
+    rate = args.rate if args.rate is not None else (ls_rate if args.lockstep else rt_rate)
+    start = args.start or start
+    duration = args.duration if args.duration is not None else duration
+    if duration == 0:
+        duration = math.inf
+    timeout = args.timeout if args.timeout is not None else timeout
+    if not (duration > 0 and timeout > 0 and rate > 0 and math.isfinite(timeout) and math.isfinite(rate)):
         say("error: --duration, --timeout and --rate must be positive")
         return 2
+    if not 0 <= args.instance <= 255 - SYSTEM_ID:
+        say("error: --instance must be 0..254")
+        return 2
     try:
+        home = home_from(args)
         param_set = sim_param_set_from_args(args)
         params = param_set.as_dict()
         divider = control_divider(float(params["SIM_RATE_HZ"]), rate)
         key = load_signing_key(args.signing_key) if args.signing_key else None
-    except (ParamError, ValueError, LinkError) as exc:
+        if args.vehicle == "iris":  # at the home, yaw north
+            first = SimpleNamespace(position=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0),
+                                    acceleration=(0.0, 0.0, 0.0), jerk=(0.0, 0.0, 0.0), snap=(0.0, 0.0, 0.0),
+                                    yaw=0.0, yaw_rate=0.0)
+        else:
+            first = PaperTrajectory().sample(0.0)
+        sim = Simulation(params, initial_state(start, first))
+    except (ParamError, ValueError, LinkError, CliError) as exc:
         say(f"error: {exc}")
         return 2
-    sim = Simulation(params, initial_state(args.start, PaperTrajectory().sample(0.0)))
     gcs = None
     try:
         link = open_link(args)
@@ -194,14 +270,16 @@ def main(argv=None) -> int:
             path = os.path.join(args.log, time.strftime(f"{PROG}-%Y%m%d-%H%M%S.tlog"))
             link.open_tlog(path)
             info(f"logging the link to {path}")
-        config = EndpointConfig(rate, divider, args.duration, args.lockstep, args.timeout,
-                                float(params["SIM_CMD_LOSS_T"]), float(params["SIM_SPIN_US"]) * 1e-6)
+        config = EndpointConfig(rate, divider, duration, args.lockstep, timeout,
+                                float(params["SIM_CMD_LOSS_T"]), float(params["SIM_SPIN_US"]) * 1e-6,
+                                float(params["SIM_LOCKSTEP_T"]), home)
         endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info, gcs=gcs)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda signum, frame: endpoint.request_stop("interrupted"))
         host, port = link.local_address
-        info(f"{'TCP' if args.tcp is not None else 'UDP'} {host}:{port}, start {args.start}, "
-             f"wind {sim.wind_name}, waiting for a controller (system {CONTROLLER_SYSID})")
+        info(f"{'TCP' if args.tcp is not None else 'UDP'} {host}:{port}, vehicle {args.vehicle}, start {start}, "
+             f"wind {sim.wind_name}, sensors {'raw' if int(params['SIM_RAW_EN']) else 'estimator output'}, "
+             f"home {home.lat_deg:.6f},{home.lon_deg:.6f},{home.alt_m:g}; waiting for an autopilot (any system id)")
         if gcs is not None:
             info(f"parameter port UDP {args.bind}:{gcs.link.local_address[1]}")
         end = endpoint.run()

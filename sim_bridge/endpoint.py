@@ -1,24 +1,36 @@
 """The vehicle behind MAVLink: PX4's simulator protocol around the simulator core (docs/mavlink.md).
 
 :class:`VehicleEndpoint` owns the clock (lockstep or real time), turns each state sample into
-messages, applies HIL_ACTUATOR_CONTROLS and scores the flight against the truth.  The message
-builders are small functions of the state in :mod:`sim_bridge.sim_messages`; every frame and unit
-conversion goes through :mod:`flightctl.frames`.  The physics stays in
-:class:`~sim_bridge.simulation.Simulation`.
+messages (:class:`~sim_bridge.sim_messages.SampleComposer`), applies HIL_ACTUATOR_CONTROLS and
+scores the flight against the truth.  Every frame and unit conversion goes through
+:mod:`flightctl.frames`.  The physics stays in :class:`~sim_bridge.simulation.Simulation`.
 
 One sample, sent in this order (HIL_SENSOR closes it, as PX4's lockstep uses it as the tick):
-``HEARTBEAT`` (when due, 1 Hz), ``HIL_STATE_QUATERNION`` (plant truth), ``ODOMETRY`` (what the
-sensors measure: the state the in-process runner's controller sees), ``HIL_GPS`` (10 Hz, measured),
-``HIL_SENSOR`` (accelerometer from the true specific force, gyro and magnetometer from the measured
-rates and attitude, barometer from the measured height).  time_usec is the sample's simulated time.
+``HEARTBEAT`` (when due, 1 Hz), ``HIL_STATE_QUATERNION`` (plant truth), ``ODOMETRY`` (the
+estimator-output model: the state the in-process runner's controller sees; off with the raw
+sensors), ``HIL_GPS`` (when a fix is due), ``HIL_SENSOR``.  time_usec is the sample's simulated
+time: sample k is at k periods, and the first sample sent is k = 1 (time_usec never 0: PX4's
+lockstep reads 0 as unset).
+
+Start (freewheeling, as Gazebo and jMAVSim): from the first valid message (UDP) or the TCP
+accept, the simulation runs with zero commands (at rest on the ground, or an airborne start held
+at its initial state) and sends samples paced in real time at the sample rate, until the first
+HIL_ACTUATOR_CONTROLS.  Lockstep (``--lockstep``) begins with the first command that carries the
+lockstep flag: the newest command whose time_usec is at or after the current sample's simulates
+that sample; a command for a sample already passed is stale.  A sample whose command does not
+come within SIM_LOCKSTEP_T (wall clock, default 1 s like Gazebo's lockstep poll) is simulated with
+the last command received and counted (``lockstep_timeouts``); no timestamp is ever sent twice.
+Real time steps on the wall clock and applies the newest command.
 
 Failsafe (SIM_CMD_LOSS_T, wall clock): with no usable HIL_ACTUATOR_CONTROLS for that long after
 the first one, the motors go to zero and the loss is reported (log, summary ``command_loss``,
-STATUSTEXT on the parameter port when it is on).  Real time keeps stepping with the motors at
-zero; lockstep, which steps only on a command, holds zero as the command.  A command that
-arrives later is applied again.  ``--timeout`` later still ends the run (controller lost).
-Lockstep re-sends the sample it waits for every LOCKSTEP_RESEND_S (sample 0 every
-RESEND_INTERVAL_S), so one lost datagram delays a lockstep run instead of stalling it.
+STATUSTEXT on the parameter port when it is on).  A command that arrives later is applied
+again.  ``--timeout`` later still ends the run (controller lost); before the first command it
+counts from the start of the freewheeling.
+
+Identity: any autopilot system id is accepted (PX4 instance n is system 1 + n); the link locks
+onto the system of the first valid message.  COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL for
+HIL_STATE_QUATERNION (PX4 asks for 5000 us on connect) is applied and acknowledged.
 
 Scoring: at every simulated sample that has a target, the error is the true position at the sample
 minus the latest POSITION_TARGET_LOCAL_NED received (a controller sends the target before the
@@ -31,25 +43,25 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from flightctl.frames import vec_ned_to_nwu
+from flightctl.frames import PX4_SITL_HOME, Home, vec_ned_to_nwu
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import RollingPercentiles
 
-from .sim_messages import ARMED, decode_controls, heartbeat_msg, sample_messages  # noqa: F401
+from .sim_messages import ARMED, SampleComposer, decode_controls, heartbeat_msg, is_armed, sample_messages  # noqa: F401
 from .simulation import Simulation
 
-RESEND_INTERVAL_S = 0.05     # sample 0 is re-sent this often until the first command
-LOCKSTEP_RESEND_S = 0.5      # later samples this often while their command is awaited
 POLL_S = 0.05                # longest select() wait: stop requests and timeouts are seen this fast
 SLIP_LIMIT_S = 0.05          # real time: further behind the schedule than this, re-base it
 HEARTBEAT_PERIOD_US = 1_000_000
-GPS_PERIOD_US = 100_000
 PROGRESS_PERIOD_US = 5_000_000
 
 _ID_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _ID_TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
+_ID_COMMAND_LONG = mavlink.MAVLINK_MSG_ID_COMMAND_LONG
+_ID_HSQ = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 _POSITION_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_ZERO_COMMAND = ([0.0] * 4, False, False, False)
 
 
 # ---- the endpoint ------------------------------------------------------------------------------
@@ -58,11 +70,13 @@ _POSITION_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITIO
 class EndpointConfig:
     rate_hz: float            # sensor/command rate, divides the physics rate
     divider: int              # physics steps per sample
-    duration_s: float
+    duration_s: float         # simulated seconds to fly (math.inf: no limit)
     lockstep: bool
     timeout_s: float = 5.0    # wall seconds without a command: controller lost
     cmd_loss_s: float = 0.5   # wall seconds without a command: motors to zero (SIM_CMD_LOSS_T)
     spin_s: float = 0.0       # busy-wait window (SIM_SPIN_US): after each send, before each tick
+    lockstep_wait_s: float = 1.0  # SIM_LOCKSTEP_T: the longest wait for a sample's command
+    home: Home = PX4_SITL_HOME
 
 
 class VehicleEndpoint:
@@ -80,27 +94,38 @@ class VehicleEndpoint:
         self._progress = progress
         physics_hz = 1.0 / sim.dt
         self._period_us = config.divider * 1_000_000 / physics_hz
-        self.n_samples = int(round(config.duration_s * config.rate_hz))
+        self.n_samples = (math.inf if not math.isfinite(config.duration_s)
+                          else int(round(config.duration_s * config.rate_hz)))
         self.k = 0                        # index of the sample the vehicle is at
+        self.composer: SampleComposer | None = None
         self._sample_msgs: list = []
-        self._next_gps_us = self._next_heartbeat_us = self._next_progress_us = 0
+        self._next_heartbeat_us = self._next_progress_us = 0
         self._last_send_wall = self._last_command_wall = self._last_heartbeat_wall = 0.0
         self._stop: Optional[str] = None
+        self.phase = "waiting"            # waiting, freewheel, lockstep, realtime
+        self.freewheel_samples = 0
+        self._k0 = 0                      # the sample the first command found (end of the freewheeling)
         # commands
         self.received = self.stale = self.duplicate = self.future = self.invalid = 0
         self._pending = None              # lockstep: decoded command for sample k
-        self._latest = None               # real time: newest decoded command
+        self._pending_us = -1
+        self._latest = None               # newest decoded command (real time applies it)
         self._latest_us = -1
         self._fresh = False
+        self._first_command = None        # the message that ended the freewheeling
         self._commanded = False           # a first command arrived (the loss watchdog is armed)
         self._motors_cut = False
         self.command_losses: list[dict] = []
-        self.resent_samples = 0
+        self.lockstep_timeouts = 0
         self.missed_deadlines = self.schedule_slips = 0
+        self.autopilot: dict | None = None
+        self.message_intervals = 0
         # scoring
         self._target_nwu = None
         self.targets = self._scored = self.saturated = 0
         self._sum_sq_position = 0.0
+        self.errors_m: list[float] = []   # per scored sample, |truth - target| (m)
+        self.record_errors = False
         self.wall_s = 0.0
 
     def sample_us(self, k: int) -> int:
@@ -110,6 +135,10 @@ class VehicleEndpoint:
         """Safe from a signal handler: the loop ends at its next check (within POLL_S)."""
         self._stop = reason
 
+    def _done(self) -> bool:
+        """The flight's duration is commanded time: it counts from the first command."""
+        return self.phase in ("lockstep", "realtime") and self.k - self._k0 >= self.n_samples
+
     # ---- the loop ------------------------------------------------------------------------
     def run(self) -> str:
         t0 = time.monotonic()
@@ -117,16 +146,20 @@ class VehicleEndpoint:
             if not self._wait_for_peer():
                 return "interrupted"
             self._log(f"controller at {self.link.peer[0]}:{self.link.peer[1]}; "
-                      f"{'lockstep' if self.config.lockstep else 'real time'} at {self.config.rate_hz:g} Hz")
+                      f"{'lockstep' if self.config.lockstep else 'real time'} at {self.config.rate_hz:g} Hz; "
+                      f"freewheeling until its first command")
+            self.composer = SampleComposer(self.link.mav, self.sim, self._period_us, self.config.home,
+                                           int(time.time() * 1e6))
             self.link.send(heartbeat_msg(self.link.mav))
             self._last_heartbeat_wall = time.monotonic()
             self._next_heartbeat_us = HEARTBEAT_PERIOD_US
-            self._build_sample()
-            self._send_sample()
-            self._last_command_wall = time.monotonic()
-            return self._lockstep() if self.config.lockstep else self._realtime()
+            self._last_command_wall = time.monotonic()  # --timeout counts from here until the first command
+            end = self._freewheel()
+            if end is not None:
+                return end
+            return self._lockstep() if self.phase == "lockstep" else self._realtime()
         except LinkClosedError as exc:
-            if self.k >= self.n_samples:  # the controller left after the last command: done
+            if self._done():  # the controller left after the last command: done
                 return "completed"
             self._log(f"link closed: {exc}")
             return "link_closed"
@@ -134,46 +167,111 @@ class VehicleEndpoint:
             self.wall_s = time.monotonic() - t0
 
     def _wait_for_peer(self) -> bool:
-        """UDP: until a valid message from the expected system; TCP: until a connection."""
-        while self.link.peer is None:
+        """UDP: until a valid message; TCP: until a connection.  Any system id: the link then
+        accepts only the system of the first valid message."""
+        link = self.link
+        while link.peer is None:
             if self._stop:
                 return False
-            self._dispatch(self.link.poll(POLL_S))
+            self._dispatch(link.poll(POLL_S))
         return True
 
-    def _lockstep(self) -> str:
+    def _lock_sysid(self, msg) -> None:
+        if self.autopilot is None:
+            self.autopilot = {"sysid": msg.get_srcSystem(), "compid": msg.get_srcComponent()}
+            if self.link.expected_sysid is None:
+                self.link.expected_sysid = msg.get_srcSystem()
+                self._log(f"autopilot: system {msg.get_srcSystem()} component {msg.get_srcComponent()}")
+
+    def _freewheel(self) -> Optional[str]:
+        """Step with zero commands (at rest / held), one sample per period of the wall clock, until
+        the first command; then decide lockstep or real time.  None when flying goes on."""
         link = self.link
+        period_s = self._period_us * 1e-6
+        self.phase = "freewheel"
+        next_tick = time.monotonic()
         while True:
             if self._stop:
                 return self._stop
+            now = time.monotonic()
+            if now >= next_tick:
+                if now - next_tick > SLIP_LIMIT_S:
+                    next_tick = now
+                next_tick += period_s
+                self._freewheel_step()
+                if now - self._last_heartbeat_wall >= 1.0:
+                    link.send(heartbeat_msg(link.mav))
+                    self._last_heartbeat_wall = now
+                if now - self._last_command_wall > self.config.timeout_s:
+                    return self._lost()
+            self._dispatch(link.poll(max(min(next_tick - time.monotonic(), POLL_S), 0.0)))
+            self._service()
+            first = self._first_command
+            if first is not None:
+                flagged = bool(first.flags & mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
+                if self.config.lockstep and not flagged:
+                    self._log("lockstep asked, but the first command has no lockstep flag: real time")
+                self.phase = "lockstep" if self.config.lockstep and flagged else "realtime"
+                self._k0 = self.k
+                self._log(f"first command at sample {self.k} (t = {self.sample_us(self.k) * 1e-6:.3f} s, "
+                          f"answering time_usec {first.time_usec}); {self.phase} from here")
+                return None
+
+    def _freewheel_step(self) -> None:
+        step = self.sim.freewheel_step
+        for _ in range(self.config.divider):
+            step()
+        self.k += 1
+        self.freewheel_samples += 1
+        self._build_sample()
+        self._send_sample()
+
+    def _lockstep(self) -> str:
+        link = self.link
+        wait_since = time.monotonic()
+        while True:
+            if self._stop:
+                return self._stop
+            if self._pending is not None:
+                command, self._pending = self._pending, None
+                self._advance(command)
+                if self._done():
+                    return "completed"
+                wait_since = time.monotonic()
+                continue
             timeout = POLL_S
             now = time.monotonic()
             if self._commanded and not self._motors_cut:  # wake in time for the command-loss watchdog
                 timeout = min(timeout, max(self._last_command_wall + self.config.cmd_loss_s - now, 0.001))
+            timeout = min(timeout, max(wait_since + self.config.lockstep_wait_s - now, 0.0))
             spin = max(self._last_send_wall + self.config.spin_s - now, 0.0)  # the answer is due
             self._dispatch(link.poll(timeout, spin))
             self._service()
             if self._pending is not None:
-                command, self._pending = self._pending, None
-                self._advance(command)
-                if self.k >= self.n_samples:
-                    return "completed"
                 continue
             now = time.monotonic()
-            if now - self._last_send_wall >= (RESEND_INTERVAL_S if self.k == 0 else LOCKSTEP_RESEND_S):
-                self.resent_samples += self.k > 0
-                self._send_sample()
-                if now - self._last_heartbeat_wall >= 1.0:
-                    link.send(heartbeat_msg(link.mav))
-                    self._last_heartbeat_wall = now
             self._check_command_loss(now)
             if now - self._last_command_wall > self.config.timeout_s:
                 return self._lost()
+            if now - wait_since >= self.config.lockstep_wait_s:  # bounded wait: step on, counted
+                self.lockstep_timeouts += 1
+                if self.lockstep_timeouts <= 5 or self.lockstep_timeouts % 100 == 0:
+                    self._log(f"no command for sample {self.k} (time_usec {self.sample_us(self.k)}) within "
+                              f"{self.config.lockstep_wait_s:g} s: stepping on with the last command "
+                              f"({self.lockstep_timeouts} so far)")
+                self._advance(self._latest if self._latest is not None else _ZERO_COMMAND)
+                if self._done():
+                    return "completed"
+                wait_since = time.monotonic()
+                if now - self._last_heartbeat_wall >= 1.0:
+                    link.send(heartbeat_msg(link.mav))
+                    self._last_heartbeat_wall = now
 
     def _realtime(self) -> str:
         link = self.link
         period_s = self._period_us * 1e-6
-        next_tick = time.monotonic() + period_s
+        next_tick = time.monotonic()
+        self._fresh = True  # the first command is fresh for the first real-time step
         while True:
             if self._stop:
                 return self._stop
@@ -187,15 +285,12 @@ class VehicleEndpoint:
                 self.schedule_slips += 1
                 next_tick = now
             next_tick += period_s
-            if self._latest is None:  # before the first command: held, time does not advance
-                self._send_sample()
-            else:
-                if not self._fresh:
-                    self.missed_deadlines += 1
-                self._fresh = False
-                self._advance(self._latest)
-                if self.k >= self.n_samples:
-                    return "completed"
+            if not self._fresh:
+                self.missed_deadlines += 1
+            self._fresh = False
+            self._advance(self._latest)
+            if self._done():
+                return "completed"
             if now - self._last_heartbeat_wall >= 1.0:
                 link.send(heartbeat_msg(link.mav))
                 self._last_heartbeat_wall = now
@@ -223,9 +318,7 @@ class VehicleEndpoint:
         gap = now - self._last_command_wall
         if gap > self.config.cmd_loss_s or force:
             self._motors_cut = True
-            zero = ([0.0] * 4, False, False)
-            if self._latest is not None:
-                self._latest = zero  # real time steps on with this
+            self._latest = _ZERO_COMMAND  # real time, and a lockstep wait that runs out, step on with this
             self.command_losses.append({"sim_time_s": self.sample_us(self.k) * 1e-6, "after_s": gap, "resumed_after_s": None})
             self._report(f"no actuator command for {gap:.3f} s (SIM_CMD_LOSS_T {self.config.cmd_loss_s:g} s): "
                          f"motors to zero at t = {self.sample_us(self.k) * 1e-6:.3f} s")
@@ -256,8 +349,14 @@ class VehicleEndpoint:
         fresh.plant.aero_on = bool(int(params["SIM_AERO_EN"]))
         fresh.wind_now = old.wind_now
         self.sim = fresh
+        if self.composer is not None:
+            old_composer = self.composer
+            self.composer = SampleComposer(self.link.mav, fresh, self._period_us, self.config.home,
+                                           old_composer.utc_start_us)
+            self.composer.set_interval(old_composer.hsq_interval_us)
         self.config.cmd_loss_s = float(params["SIM_CMD_LOSS_T"])
         self.config.spin_s = float(params["SIM_SPIN_US"]) * 1e-6
+        self.config.lockstep_wait_s = float(params["SIM_LOCKSTEP_T"])
 
     def _lost(self) -> str:
         if self._commanded and not self._motors_cut:
@@ -272,6 +371,8 @@ class VehicleEndpoint:
     def _dispatch(self, batch) -> None:
         for msg, t_ns in batch:
             msg_id = msg.id
+            if self.autopilot is None:
+                self._lock_sysid(msg)
             if msg_id == _ID_CONTROLS:
                 if msg.time_usec == self._sent_sample_us and self._sent_ns is not None:
                     self.roundtrip_us.add((t_ns - self._sent_ns) * 1e-3)  # first answer to what we sent
@@ -282,19 +383,46 @@ class VehicleEndpoint:
                         and not msg.type_mask & _POSITION_IGNORED):
                     self._target_nwu = vec_ned_to_nwu((msg.x, msg.y, msg.z))
                     self.targets += 1
+            elif msg_id == _ID_COMMAND_LONG:
+                self._on_command_long(msg)
+
+    def _on_command_long(self, msg) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION (PX4 asks for it on connect):
+        applied and ACCEPTED; other message ids and commands UNSUPPORTED."""
+        if msg.target_system not in (0, self.link.source_system):
+            return
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and int(msg.param1) == _ID_HSQ:
+            self.message_intervals += 1
+            self._hsq_interval_us = msg.param2
+            if self.composer is not None:
+                self.composer.set_interval(msg.param2)
+            result = mavlink.MAV_RESULT_ACCEPTED
+        self.link.send(self.link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                        msg.get_srcComponent()))
 
     def _on_command(self, msg) -> None:
         self.received += 1
         t_us = msg.time_usec
-        if self.config.lockstep:
+        if self._first_command is None:
+            self._first_command = msg
+        if self.phase in ("lockstep", "freewheel") and self.config.lockstep:
             current = self.sample_us(self.k)
-            if t_us == current and self._pending is None:
-                self._pending = self._decode(msg)
-            elif t_us > current:
-                self.future += 1
-            else:  # a sample already simulated, or a second answer to this one
-                self.stale += 1
-                self.duplicate += t_us == current or (self.k > 0 and t_us == self.sample_us(self.k - 1))
+            if t_us >= current:  # the newest command at or after the current sample
+                if t_us > current:
+                    self.future += 1
+                if self._pending is not None:
+                    self.duplicate += t_us == self._pending_us
+                decoded = self._decode(msg)
+                self._latest, self._latest_us = decoded, t_us
+                if self.phase == "lockstep" or msg.flags & mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP:
+                    self._pending, self._pending_us = decoded, t_us
+                return
+            # a sample already simulated (or, freewheeling, passed): stale, but it is the last command
+            self.stale += 1
+            self.duplicate += self.k > 0 and t_us == self.sample_us(self.k - 1)
+            if t_us >= self._latest_us:
+                self._latest, self._latest_us = self._decode(msg), t_us
             return
         if t_us < self._latest_us:  # real time: out of order, older than what we apply
             self.stale += 1
@@ -312,32 +440,32 @@ class VehicleEndpoint:
             self._log(f"actuator commands back after {now - self._last_command_wall:.3f} s")
         self._commanded = True
         self._last_command_wall = now
-        decoded = decode_controls(msg)
-        self.invalid += decoded[1]
-        return decoded
+        commands, invalid, saturated = decode_controls(msg)
+        self.invalid += invalid
+        return commands, invalid, saturated, is_armed(msg)
 
     # ---- stepping and output -----------------------------------------------------------------
     def _advance(self, command) -> None:
         """Score sample k, simulate it with the command, then send sample k + 1."""
-        rotor_commands, _, saturated = command
+        rotor_commands, _, saturated, armed = command
         plant = self.sim.plant
         if self._target_nwu is not None:
-            self._sum_sq_position += math.dist(plant.position, self._target_nwu) ** 2
+            error = math.dist(plant.position, self._target_nwu)
+            self._sum_sq_position += error * error
             self._scored += 1
+            if self.record_errors:
+                self.errors_m.append(error)
         self.saturated += saturated
         step = self.sim.step
         for _ in range(self.config.divider):
-            step(rotor_commands)
+            step(rotor_commands, armed)
         self.k += 1
         self._build_sample()
         self._send_sample()
 
     def _build_sample(self) -> None:
         t_us = self.sample_us(self.k)
-        with_gps = t_us >= self._next_gps_us
-        if with_gps:
-            self._next_gps_us += GPS_PERIOD_US
-        self._sample_msgs = sample_messages(self.link.mav, t_us, self.sim, with_gps)
+        self._sample_msgs = self.composer.messages(t_us)
         if self.config.lockstep and t_us >= self._next_heartbeat_us:  # lockstep: simulated 1 Hz
             self._next_heartbeat_us += HEARTBEAT_PERIOD_US
             self._sample_msgs.insert(0, heartbeat_msg(self.link.mav))
@@ -345,7 +473,8 @@ class VehicleEndpoint:
         if self._progress is not None and t_us >= self._next_progress_us:
             self._next_progress_us += PROGRESS_PERIOD_US
             if t_us > 0:
-                self._progress(f"t = {t_us * 1e-6:.1f} / {self.config.duration_s:g} s")
+                limit = "" if not math.isfinite(self.config.duration_s) else f" / {self.config.duration_s:g}"
+                self._progress(f"t = {t_us * 1e-6:.1f}{limit} s ({self.phase})")
 
     def _send_sample(self) -> None:
         # stamped before the send: the peer may answer before sendto() even returns
@@ -359,6 +488,7 @@ class VehicleEndpoint:
         plant = self.sim.plant
         td = plant.touchdown
         steps = self.k
+        flown = steps - self.freewheel_samples
         return {
             "end": end,
             "mode": "lockstep" if self.config.lockstep else "realtime",
@@ -366,21 +496,25 @@ class VehicleEndpoint:
             "rmse_position": math.sqrt(self._sum_sq_position / self._scored) if self._scored else None,
             "scored_steps": self._scored,
             "steps": steps,
+            "freewheel_samples": self.freewheel_samples,
+            "commanded_steps": flown,
             "physics_steps": plant.steps,
             "duration_s": self.sample_us(steps) * 1e-6,
             "wall_s": self.wall_s,
             "touchdown": None if td is None else {"time_s": td.time, "vertical_speed_mps": td.vertical_speed,
                                                   "horizontal_speed_mps": td.horizontal_speed},
-            "saturation_fraction": self.saturated / steps if steps else 0.0,
+            "saturation_fraction": self.saturated / flown if flown > 0 else 0.0,
             "missed_deadlines": None if self.config.lockstep else self.missed_deadlines,
             "schedule_slips": None if self.config.lockstep else self.schedule_slips,
+            "lockstep_timeouts": self.lockstep_timeouts if self.config.lockstep else None,
             "commands": {"received": self.received, "stale": self.stale, "duplicate": self.duplicate,
                          "future": self.future, "invalid": self.invalid},
+            "autopilot": self.autopilot,
+            "message_interval_requests": self.message_intervals,
             "targets_received": self.targets,
             "dropped_packets": dict(self.link.dropped),
             "send_failures": self.link.send_failures,
             "command_loss": {"events": list(self.command_losses), "motors_cut": self._motors_cut},
-            "resent_samples": self.resent_samples,
             "gcs": None if self.gcs is None else self.gcs.counters(),
             "roundtrip_us": self.roundtrip_us.summary(),
         }

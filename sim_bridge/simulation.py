@@ -32,7 +32,16 @@ def control_divider(physics_rate_hz: float, control_rate_hz: float) -> int:
     return n
 
 
+def rotor_positions_from_params(p):
+    """SIM_ROT_POS_EN 1: the four hubs from SIM_ROTn_PX / SIM_ROTn_PY (body FRD, PX4's CA_ROTORn_PX
+    / PY convention) as body FLU (x, -y); 0: None (from SIM_ARM and SIM_FRAME)."""
+    if not int(p.get("SIM_ROT_POS_EN", 0)):
+        return None
+    return tuple((float(p[f"SIM_ROT{i}_PX"]), -float(p[f"SIM_ROT{i}_PY"])) for i in range(4))
+
+
 def vehicle_from_params(p) -> VehicleParams:
+    rotor_speed = int(p.get("SIM_MOT_CURVE", 0)) == 1
     return VehicleParams(
         mass=float(p["SIM_MASS"]), arm_length=float(p["SIM_ARM"]),
         rotor_height=float(p["SIM_ROTOR_H"]),
@@ -40,7 +49,11 @@ def vehicle_from_params(p) -> VehicleParams:
         yaw_moment_coeff=float(p["SIM_KM"]), rotor_drag_coeff=float(p["SIM_DRAG_C"]),
         rotor_radius=float(p["SIM_ROTOR_R"]), thrust_max=float(p["SIM_T_MAX"]),
         motor_time_constant=float(p["SIM_MOT_TAU"]), ground_clamp_height=float(p["SIM_GE_CLAMP"]),
-        frame=FRAMES[int(p["SIM_FRAME"])])
+        frame=FRAMES[int(p["SIM_FRAME"])], rotor_positions=rotor_positions_from_params(p),
+        motor_omega_slope=float(p["SIM_MOT_W_SLOPE"]) if rotor_speed else 0.0,
+        motor_omega_offset=float(p["SIM_MOT_W_OFS"]) if rotor_speed else 0.0,
+        motor_thrust_coeff=float(p["SIM_MOT_K_T"]) if rotor_speed else 0.0,
+        motor_time_constant_down=float(p.get("SIM_MOT_TAU_DN", 0.0)))
 
 
 def trim_on_reference(reference) -> list[float]:
@@ -57,6 +70,7 @@ def trim_on_reference(reference) -> list[float]:
 
 
 STARTS = ("air", "ground")
+ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
 def initial_state(start: str, reference) -> list[float]:
@@ -99,13 +113,32 @@ class Simulation:
     def time(self) -> float:
         return self.plant.time
 
-    def step(self, rotor_commands) -> None:
-        """One physics step with the rotor commands (normalised, [0, 1]) held over it."""
+    def step(self, rotor_commands, armed: bool = True) -> None:
+        """One physics step with the rotor commands (normalised, [0, 1]) held over it; ``armed``
+        matters only to a rotor-speed motor curve (disarmed: rotors stopped)."""
         t = self.plant.time
         wind = self.wind.velocity(t, self.plant.position)  # held over the step, like the commands
         noise = self.process_noise.value(t) if self.process_noise is not None else ZERO6
         self.wind_now = wind
-        self.plant.step(rotor_commands, wind, noise, self.dt)
+        self.plant.step(rotor_commands, wind, noise, self.dt, armed)
+        if self.estimator is not None:
+            self.estimator.advance(self._true_measurement())
+
+    def freewheel_step(self) -> None:
+        """One physics step before the controller's first command (docs/mavlink.md, "Freewheeling
+        start"): on the ground, the physics with zero commands, disarmed (the vehicle at rest);
+        airborne, the plant held at its state while time, wind, noise and the sensor models
+        advance as in :meth:`step`."""
+        plant = self.plant
+        if plant.on_ground:
+            self.step(ZERO4, armed=False)
+            return
+        t = plant.time
+        self.wind_now = self.wind.velocity(t, plant.position)
+        if self.process_noise is not None:
+            self.process_noise.value(t)
+        plant.time += self.dt
+        plant.steps += 1
         if self.estimator is not None:
             self.estimator.advance(self._true_measurement())
 

@@ -47,7 +47,8 @@ def test_an_in_process_sample_is_bit_for_bit_what_flightctl_reads_from_odometry(
         for _ in range(rng.randrange(1, 30)):
             sim.step([rng.uniform(0.4, 0.8) for _ in range(4)])
         twin = copy.deepcopy(sim)  # the same measurement noise is drawn once on each side
-        ours = InProcessVehicle(sim, 1)._sample
+        ours = InProcessVehicle(sim, 1)._sample  # after its one freewheeling step (docs/mavlink.md)
+        twin.freewheel_step()
         position, velocity, q, rates = measured_ned(twin)
         wire = decoder.decode(bytearray(odometry_msg(mav, 0, position, velocity, q, rates_flu_to_frd(rates)).pack(mav)))
         theirs = messages.sample_from_odometry(wire)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.geometry import FRAMES, allocation_matrix, rotor_command, rotor_geometry
+from flightctl.geometry import FRAMES, MotorCurve, allocation_matrix, motor_curve_from_params, rotor_geometry
 
 from .types import AttitudeReference, ControlOutput, Reference
 
@@ -32,6 +32,7 @@ class NominalVehicle:
     yaw_moment_coeff: float = 0.6059            # m (eq 4's k_m)
     thrust_max: float = 4.0                     # N per rotor
     frame: str = "plus"
+    motor: MotorCurve | None = None             # the motor curve (None: T = thrust_max u^2)
 
 
 class AttitudeAltitudeModel:
@@ -44,6 +45,7 @@ class AttitudeAltitudeModel:
         self.mass = vehicle.mass
         self.ixx, self.iyy, self.izz = vehicle.inertia
         self.thrust_max = vehicle.thrust_max
+        self.motor = vehicle.motor if vehicle.motor is not None else MotorCurve(vehicle.thrust_max)
         self.geometry = rotor_geometry(vehicle.frame, vehicle.arm_length)
         alloc = np.array(allocation_matrix(self.geometry, vehicle.yaw_moment_coeff))
         self.allocation = tuple(tuple(row) for row in alloc.tolist())
@@ -105,7 +107,8 @@ def nominal_vehicle_from_params(params) -> NominalVehicle:
         mass=float(params["VEH_MASS"]),
         inertia=(float(params["VEH_IXX"]), float(params["VEH_IYY"]), float(params["VEH_IZZ"])),
         arm_length=float(params["VEH_ARM"]), yaw_moment_coeff=float(params["VEH_KM"]),
-        thrust_max=float(params["MOT_T_MAX"]), frame=FRAMES[int(params["MOT_FRAME"])])
+        thrust_max=float(params["MOT_T_MAX"]), frame=FRAMES[int(params["MOT_FRAME"])],
+        motor=motor_curve_from_params(params))
 
 
 def hold_output(last: ControlOutput | None, reference: Reference, model, thrust_per_mass: float) -> ControlOutput:
@@ -113,7 +116,7 @@ def hold_output(last: ControlOutput | None, reference: Reference, model, thrust_
     reference, or before any output the model's trim thrusts at a level attitude."""
     if last is None:
         thrusts = list(model.trim_input())
-        commands = [rotor_command(tt, model.thrust_max) for tt in thrusts]
+        commands = [model.motor.command(tt) for tt in thrusts]
         att = AttitudeReference((reference.position[2], 0.0, 0.0, reference.yaw), (0.0,) * 4,
                                 (0.0,) * 4, (0.0, 0.0, 0.0), thrust_per_mass, False)
         return ControlOutput(thrusts, commands, reference, att, att.xi, (0.0,) * 4, False)

@@ -68,7 +68,6 @@ import math
 from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.geometry import rotor_command
 from flightctl.rotations import body_rates_to_euler_rates, quat_to_euler
 
 from .model import AttitudeAltitudeModel, hold_output, nominal_vehicle_from_params
@@ -438,8 +437,8 @@ class Px4CascadedPid:
         zero4 = (0.0, 0.0, 0.0, 0.0)
         att = AttitudeReference((rp[2], phi_d, theta_d, psi_d), zero4, zero4, (ax, ay, az),
                                 thrust / m, tilt_clamped)
-        t_max = self.thrust_max
-        commands = [rotor_command(tt, t_max) for tt in thrusts]
+        command = self.model.motor.command
+        commands = [command(tt) for tt in thrusts]
         out = ControlOutput(thrusts, commands, reference, att, xi, xi_dot, self._clipped)
         self._last_output = out
         return out

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import math
 
-from flightctl.geometry import rotor_command
 from flightctl.rotations import body_rates_to_euler_rates, quat_to_euler
 
 from .guidance import Guidance, GuidanceGains, attitude_reference
@@ -194,8 +193,8 @@ class QuadController:
         if yaw_des != xi_des[3]:
             att.xi = xi_des = (xi_des[0], xi_des[1], xi_des[2], yaw_des)
         thrusts = self.inner.step(xi, xi_dot, xi_des, att.xi_dot, att.xi_ddot, dt, freeze=freeze)
-        t_max = self.model.thrust_max
-        commands = [rotor_command(tt, t_max) for tt in thrusts]
+        command = self.model.motor.command
+        commands = [command(tt) for tt in thrusts]
         out = ControlOutput(thrusts, commands, reference, att, xi, xi_dot, self.inner.status.saturated)
         self._last_output = out
         return out

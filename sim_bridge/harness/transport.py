@@ -1,14 +1,16 @@
 """The in-process transport: the simulation stepped directly under flightctl's FlightLoop.
 
 :class:`InProcessVehicle` implements the transport contract of flightctl.transport the way
-sim_bridge's endpoint serves a lockstep flight (sim_bridge.endpoint): sample k is what the sensors
-report after k control periods (``Simulation.measure()``, drawn once per sample), its time_usec is
-``round(k * period)``, and the commands answering it are held over the next ``divider`` physics
-steps.  Samples are rounded as ODOMETRY's float32 fields round them and commands as
+sim_bridge's endpoint serves a lockstep flight (sim_bridge.endpoint): the endpoint freewheels
+one sample period (``Simulation.freewheel_step``: at rest on the ground, or an airborne start held)
+and sends sample 1, which flightctl answers at once, so lockstep starts there; sample k is what
+the sensors report after k control periods (``Simulation.measure()``, drawn once per sample), its
+time_usec is ``round(k * period)`` (never 0), and the commands answering it are held over the
+next ``divider`` physics steps.  Samples are rounded as ODOMETRY's float32 fields round them and commands as
 HIL_ACTUATOR_CONTROLS' float32 controls (decoded as the endpoint decodes them), so a flight here
 equals the same flight in lockstep over MAVLink, number for number.  No sockets; the clock is the simulated time.
 
-The simulation ends after ``n_samples`` samples (None: when the flight loop ends) or when
+The simulation ends after ``n_samples`` commanded samples (None: when the flight loop ends) or when
 :meth:`close` is called (the harness does on divergence): the next :meth:`receive` raises
 LinkClosedError, as a simulator that closes the link.
 """
@@ -46,10 +48,15 @@ class InProcessVehicle:
         self.k = 0
         self._progress, self._progress_every = progress, max(1, int(progress_every))
         self._pending = None            # the commands answering sample k
+        self._armed = True
         self._wire = SimpleNamespace(controls=(), mode=0)  # HIL_ACTUATOR_CONTROLS as decoded
         self._closed: Optional[str] = None
         self.stale_commands = 0
         self.saturated = 0              # answered samples with an armed rotor at 0 or 1 (as the endpoint counts)
+        step = sim.freewheel_step       # the endpoint's freewheeling start: one period, then sample 1
+        for _ in range(divider):
+            step()
+        self.k = self._k0 = 1
         self._sample = self._build()
 
     # --- clocks ---------------------------------------------------------------------------------
@@ -91,13 +98,13 @@ class InProcessVehicle:
         commands = self._pending
         if commands is not None:  # the answer to sample k arrived: simulate it, then sample k + 1
             self._pending = None
-            step = self.sim.step
+            step, armed = self.sim.step, self._armed
             for _ in range(self.divider):
-                step(commands)
+                step(commands, armed)
             k = self.k = self.k + 1
             if self._progress is not None and k % self._progress_every == 0:
                 self._progress(self.sim.time, None if self.n_samples is None else self.n_samples * self.period_us * 1e-6)
-            self._sample = self._build() if (self.n_samples is None or k < self.n_samples) else None
+            self._sample = self._build() if (self.n_samples is None or k - self._k0 < self.n_samples) else None
         if self._closed is not None:
             raise LinkClosedError(self._closed)
         sample = self._sample
@@ -120,6 +127,7 @@ class InProcessVehicle:
             return
         controls = _F32x4.unpack(_F32x4.pack(*commands))
         c0, c1, c2, c3 = controls
+        self._armed = bool(armed)
         if armed and 0.0 < c0 < 1.0 and 0.0 < c1 < 1.0 and 0.0 < c2 < 1.0 and 0.0 < c3 < 1.0:
             self._pending = controls  # what decode_controls gives for this (the common case)
             return

@@ -47,9 +47,13 @@ class Plant:
         self.aero_on = aero_on
         self.state = list(state) if state is not None else trim_state((0.0, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3)
         self.time = 0.0
-        hover = rotor_command(vehicle.mass * GRAVITY_MPS2 / 4.0, vehicle.thrust_max)
-        self.rotor_speed = [hover] * 4  # normalised rotor speeds after the motor lag
-        self._lag_dt = self._lag_gain = None  # the lag's gain 1 - exp(-dt / tau), for the last dt
+        if vehicle.rotor_speed_curve:
+            hover = vehicle.rotor_speed_for_thrust(vehicle.mass * GRAVITY_MPS2 / 4.0)
+        else:
+            hover = rotor_command(vehicle.mass * GRAVITY_MPS2 / 4.0, vehicle.thrust_max)
+        # after the motor lag: normalised rotor speeds (T = T_max u^2), or rad/s (rotor-speed curve)
+        self.rotor_speed = [hover] * 4
+        self._lag_dt = self._lag_gain = self._lag_gain_down = None  # 1 - exp(-dt / tau), for the last dt
         self.on_ground = self.state[2] <= 0.0
         self.touchdown: Touchdown | None = None
         self.saturated_steps = 0
@@ -57,12 +61,14 @@ class Plant:
 
     # --- inputs -> thrusts -----------------------------------------------------------------
     def thrusts(self) -> tuple[float, float, float, float]:
-        """T_i = T_max u_i^2 of the lagged rotor speeds (flightctl.geometry.rotor_thrust, unrolled)."""
-        t_max = self.vehicle.thrust_max
+        """T_i = T_max u_i^2 of the lagged rotor speeds (flightctl.geometry.rotor_thrust, unrolled),
+        or k omega_i^2 for the rotor-speed curve."""
+        v = self.vehicle
+        t_max = v.motor_thrust_coeff if v.motor_omega_slope > 0.0 else v.thrust_max
         u0, u1, u2, u3 = self.rotor_speed
         return (t_max * u0 * u0, t_max * u1 * u1, t_max * u2 * u2, t_max * u3 * u3)
 
-    def _advance_motors(self, rotor_commands, dt: float) -> None:
+    def _advance_motors(self, rotor_commands, dt: float, armed: bool = True) -> None:
         c0, c1, c2, c3 = rotor_commands
         if 0.0 < c0 < 1.0 and 0.0 < c1 < 1.0 and 0.0 < c2 < 1.0 and 0.0 < c3 < 1.0:
             commands = [c0, c1, c2, c3]  # the common case (a NaN fails every comparison)
@@ -70,20 +76,31 @@ class Plant:
             commands = [_motor_command(u) for u in rotor_commands]
             if any(u < 0.0 or u > 1.0 for u in rotor_commands):
                 self.saturated_steps += 1  # beyond the range (a NaN is cut, not counted)
-        tau = self.vehicle.motor_time_constant
-        if tau <= 0.0:
+        v = self.vehicle
+        if v.motor_omega_slope > 0.0:  # Gazebo: omega_ref = slope u + offset armed, 0 disarmed
+            slope, offset = v.motor_omega_slope, v.motor_omega_offset
+            commands = [slope * u + offset for u in commands] if armed else [0.0] * 4
+        tau = v.motor_time_constant
+        tau_down = v.motor_time_constant_down
+        if tau <= 0.0 and tau_down <= 0.0:
             self.rotor_speed = commands
             return
         if dt != self._lag_dt:  # exact first-order lag over the step, then held
-            self._lag_dt, self._lag_gain = dt, 1.0 - math.exp(-dt / tau)
-        a = self._lag_gain
-        self.rotor_speed = [w + a * (c - w) for w, c in zip(self.rotor_speed, commands)]
+            self._lag_dt = dt
+            self._lag_gain = 1.0 - math.exp(-dt / tau) if tau > 0.0 else 1.0
+            self._lag_gain_down = 1.0 - math.exp(-dt / tau_down) if tau_down > 0.0 else self._lag_gain
+        a, a_down = self._lag_gain, self._lag_gain_down
+        if a_down == a:
+            self.rotor_speed = [w + a * (c - w) for w, c in zip(self.rotor_speed, commands)]
+        else:  # Gazebo's motor model: its own time constant up and down
+            self.rotor_speed = [w + (a if c > w else a_down) * (c - w) for w, c in zip(self.rotor_speed, commands)]
 
     # --- stepping ---------------------------------------------------------------------------
     def step(self, rotor_commands, wind_world: Vec3 = (0.0, 0.0, 0.0), accel_noise=ZERO6,
-             dt: float = 0.001) -> list[float]:
-        """Advance one physics step of ``dt`` seconds; returns the new state list."""
-        self._advance_motors(rotor_commands, dt)
+             dt: float = 0.001, armed: bool = True) -> list[float]:
+        """Advance one physics step of ``dt`` seconds; returns the new state list.  ``armed``
+        matters only to the rotor-speed motor curve (disarmed: the rotors stop)."""
+        self._advance_motors(rotor_commands, dt, armed)
         thrusts = self.thrusts()
         state = self.state
         if self.on_ground:
