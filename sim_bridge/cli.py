@@ -134,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim_bridge parameter file (.params), applied before the options above")
     ap.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON to PATH")
     ap.add_argument("--log", metavar="DIR", help="record the link as a .tlog in DIR")
+    ap.add_argument("--truth-log", metavar="PATH",
+                    help="write the truth per sample as CSV (time_us, phase, NED position and velocity, "
+                         "roll/pitch/yaw, rotor commands, armed, wind) at the end")
     ap.add_argument("--gcs", type=int, metavar="PORT",
                     help="the simulator's own parameter port (UDP, MAVLink parameter protocol; off by default)")
     ap.add_argument("--bind", default=HOST, metavar="ADDR", help=f"address both ports bind (default {HOST})")
@@ -274,6 +277,8 @@ def main(argv=None) -> int:
                                 float(params["SIM_CMD_LOSS_T"]), float(params["SIM_SPIN_US"]) * 1e-6,
                                 float(params["SIM_LOCKSTEP_T"]), home)
         endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info, gcs=gcs)
+        if args.truth_log:
+            endpoint.truth_rows = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda signum, frame: endpoint.request_stop("interrupted"))
         host, port = link.local_address
@@ -288,6 +293,9 @@ def main(argv=None) -> int:
         if gcs is not None:
             gcs.close()
     summary = endpoint.summary(end)
+    if args.truth_log:
+        from .endpoint import write_truth_csv
+        write_truth_csv(args.truth_log, endpoint.truth_rows)
     print(format_summary(summary), flush=True)
     if args.summary_json:
         with open(args.summary_json, "w", encoding="utf-8") as f:

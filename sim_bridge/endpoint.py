@@ -43,7 +43,8 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from flightctl.frames import PX4_SITL_HOME, Home, vec_ned_to_nwu
+from flightctl.frames import PX4_SITL_HOME, Home, quat_nwu_to_ned, vec_ned_to_nwu, vec_nwu_to_ned
+from flightctl.rotations import quat_to_euler
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import RollingPercentiles
 
@@ -51,6 +52,12 @@ from .sim_messages import ARMED, SampleComposer, decode_controls, heartbeat_msg,
 from .simulation import Simulation
 
 POLL_S = 0.05                # longest select() wait: stop requests and timeouts are seen this fast
+# Lockstep only: sample 1 waits this long (wall) for its answer before the freewheeling goes on at
+# the sample rate.  A lockstep controller answers every sample at once, but its first step builds
+# its controller (flightctl: 5-10 ms, more than a 4 ms period); without the grace the race with
+# sample 2 would decide where lockstep starts, and a flight would not be the same flight twice.
+# PX4, which sends nothing for seconds, just starts this much later.
+FIRST_ANSWER_WAIT_S = 0.25
 SLIP_LIMIT_S = 0.05          # real time: further behind the schedule than this, re-base it
 HEARTBEAT_PERIOD_US = 1_000_000
 PROGRESS_PERIOD_US = 5_000_000
@@ -124,8 +131,7 @@ class VehicleEndpoint:
         self._target_nwu = None
         self.targets = self._scored = self.saturated = 0
         self._sum_sq_position = 0.0
-        self.errors_m: list[float] = []   # per scored sample, |truth - target| (m)
-        self.record_errors = False
+        self.truth_rows: list | None = None   # set to a list to record the truth per sample (--truth-log)
         self.wall_s = 0.0
 
     def sample_us(self, k: int) -> int:
@@ -190,6 +196,7 @@ class VehicleEndpoint:
         period_s = self._period_us * 1e-6
         self.phase = "freewheel"
         next_tick = time.monotonic()
+        grace = FIRST_ANSWER_WAIT_S if self.config.lockstep else 0.0
         while True:
             if self._stop:
                 return self._stop
@@ -199,6 +206,8 @@ class VehicleEndpoint:
                     next_tick = now
                 next_tick += period_s
                 self._freewheel_step()
+                if self.k == 1:
+                    next_tick += grace
                 if now - self._last_heartbeat_wall >= 1.0:
                     link.send(heartbeat_msg(link.mav))
                     self._last_heartbeat_wall = now
@@ -217,7 +226,18 @@ class VehicleEndpoint:
                           f"answering time_usec {first.time_usec}); {self.phase} from here")
                 return None
 
+    def _record_truth(self, rotor_commands, armed) -> None:
+        """One row of --truth-log: sample k's truth (NED, FRD) and the command it is flown with."""
+        plant = self.sim.plant
+        x, y, z = vec_nwu_to_ned(plant.position)
+        vx, vy, vz = vec_nwu_to_ned(plant.velocity)
+        roll, pitch, yaw = quat_to_euler(quat_nwu_to_ned(plant.quaternion))
+        self.truth_rows.append((self.sample_us(self.k), self.phase, x, y, z, vx, vy, vz, roll, pitch, yaw,
+                                *rotor_commands, int(bool(armed)), *self.sim.wind_now))
+
     def _freewheel_step(self) -> None:
+        if self.truth_rows is not None:
+            self._record_truth((0.0, 0.0, 0.0, 0.0), False)
         step = self.sim.freewheel_step
         for _ in range(self.config.divider):
             step()
@@ -453,8 +473,8 @@ class VehicleEndpoint:
             error = math.dist(plant.position, self._target_nwu)
             self._sum_sq_position += error * error
             self._scored += 1
-            if self.record_errors:
-                self.errors_m.append(error)
+        if self.truth_rows is not None:
+            self._record_truth(rotor_commands, armed)
         self.saturated += saturated
         step = self.sim.step
         for _ in range(self.config.divider):
@@ -518,3 +538,19 @@ class VehicleEndpoint:
             "gcs": None if self.gcs is None else self.gcs.counters(),
             "roundtrip_us": self.roundtrip_us.summary(),
         }
+
+
+TRUTH_COLUMNS = ("time_us", "phase", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw",
+                 "u0", "u1", "u2", "u3", "armed", "wind_n", "wind_w", "wind_u")
+
+
+def write_truth_csv(path, rows) -> None:
+    """--truth-log: one row per sample: time_usec, phase, the true position (m) and velocity (m/s)
+    in NED about the home, roll / pitch / yaw (rad, NED/FRD), the rotor commands the sample was
+    flown with, armed, the wind (m/s, NWU)."""
+    import csv
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(TRUTH_COLUMNS)
+        for row in rows:
+            w.writerow(row[:2] + tuple(f"{v:.6g}" if isinstance(v, float) else v for v in row[2:]))
