@@ -82,21 +82,25 @@ class RawSpec:
 #   iris.sdf.jinja's IMU (ADIS16448-derived: gyro 1.8665e-4 rad/s/sqrt(Hz), random walk 3.8785e-5,
 #   tau 1000 s, turn-on 0.0087 rad/s; accel 1.86e-3 m/s^2/sqrt(Hz), random walk 6e-3, tau 300 s,
 #   turn-on 0.196 m/s^2), magnetometer 100 Hz 4e-4 gauss/sqrt(Hz), random walk 6.4e-6, tau 600 s,
-#   barometer 50 Hz with 1 Pa white noise and no drift, GPS 5 Hz delayed 120 ms; Gazebo's GPS
-#   position error is a few mm as coded (its random walk is scaled by dt^1.5) while it reports
-#   eph = epv = 1 m: we use an honest 0.2 m / 0.35 m Gauss-Markov error with Gazebo's 60 s
-#   correlation time, velocity noise as Gazebo's densities give at its 250 Hz update (0.2 and 0.4
-#   (m/s)/sqrt(Hz) -> 0.013 / 0.025 m/s).
+#   barometer 50 Hz with 1 Pa white noise and no drift, GPS 5 Hz delayed 120 ms.  Gazebo's GPS
+#   plugin states a 2 m/s/sqrt(Hz) random walk with a 60 s correlation time, but as coded (the walk
+#   scaled by dt^1.5, the decay bias/60 per 4 ms update) its bias is a Gauss-Markov error of
+#   2.8 mm / 5.6 mm std with a 0.24 s correlation time; that is what PX4 has been tuned and tested
+#   against, so raw keeps it, and reports it honestly (eph = epv = 1 cm, the field's resolution,
+#   where Gazebo says 1 m).  Velocity noise as Gazebo's densities give at its 250 Hz update (0.2
+#   and 0.4 (m/s)/sqrt(Hz) -> 0.013 / 0.025 m/s).  A receiver-like error (SIM_GPS_H_SD 0.2,
+#   SIM_GPS_V_SD 0.35, SIM_GPS_TAU 60) is one parameter file away; docs/px4_sitl.md says what
+#   PX4 made of it.
 #  raw-light: a better IMU (ICM-42688-P datasheet: gyro 2.8 mdps/sqrt(Hz) = 4.9e-5 rad/s/sqrt(Hz),
 #   accel 70 ug/sqrt(Hz) = 6.9e-4 m/s^2/sqrt(Hz); the random walks and turn-on biases a quarter of
-#   the ADIS-derived ones) and an RTK-class GPS at 10 Hz (2 cm / 4 cm, 60 s; 0.01 / 0.02 m/s).
+#   the ADIS-derived ones) and the same GPS error at 10 Hz with a third of the velocity noise.
 PRESETS = {
     "raw": RawSpec(1.8665e-4, 3.8785e-5, 1000.0, 0.0087, 1.86e-3, 6.0e-3, 300.0, 0.196,
                    50.0, 1.0, 0.0, 100.0, 4.0e-4, 6.4e-6, 600.0,
-                   5.0, 0.12, 0.2, 0.35, 60.0, 0.0126, 0.0253),
+                   5.0, 0.12, 0.0028, 0.0056, 0.24, 0.0126, 0.0253),
     "raw-light": RawSpec(4.9e-5, 9.7e-6, 1000.0, 0.0022, 6.9e-4, 1.5e-3, 300.0, 0.049,
                          50.0, 1.0, 0.0, 100.0, 4.0e-4, 6.4e-6, 600.0,
-                         10.0, 0.12, 0.02, 0.04, 60.0, 0.01, 0.02),
+                         10.0, 0.12, 0.0028, 0.0056, 0.24, 0.0042, 0.0084),
 }
 
 

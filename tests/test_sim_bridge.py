@@ -179,8 +179,9 @@ def test_port_taken_fails_at_once_with_a_clear_message(tmp_path, kind):
 # ---- handshake and frames --------------------------------------------------------------------
 
 def test_handshake_and_frames_end_to_end_then_controller_lost(tmp_path):
-    """The first sample is the paper's reference at t = 0 in NED; unanswered, sample 0 is re-sent
-    with the same time_usec until the timeout reports the controller lost."""
+    """The first sample (time_usec one period, never 0) is the paper's reference at t = 0 in NED,
+    held there while sim_bridge freewheels with time advancing; unanswered, the timeout reports
+    the controller lost."""
     port = free_port()
     with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--start", "air", "--timeout", "1",
                     "--quiet") as sim:
@@ -193,12 +194,14 @@ def test_handshake_and_frames_end_to_end_then_controller_lost(tmp_path):
         _, err = sim.output()
         assert "controller lost" in err
         summary = sim.summary()
-    assert summary["end"] == "controller_lost" and summary["steps"] == 0
+    assert summary["end"] == "controller_lost" and summary["commanded_steps"] == 0
+    assert summary["freewheel_samples"] == summary["steps"] > 5
 
     hb = ctl.of_type("HEARTBEAT")[0]
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 200)
     sensors = ctl.of_type("HIL_SENSOR")
-    assert len(sensors) >= 5 and {m.time_usec for m in sensors} == {0}  # re-sent, never advanced
+    times = [m.time_usec for m in sensors]
+    assert len(sensors) >= 5 and times == [PERIOD_US * (k + 1) for k in range(len(times))]  # never re-sent
 
     ref = PaperTrajectory().sample(0.0)
     odo = ctl.of_type("ODOMETRY")[0]
@@ -214,7 +217,8 @@ def test_handshake_and_frames_end_to_end_then_controller_lost(tmp_path):
     assert tuple(hsq.attitude_quaternion) == pytest.approx(tuple(odo.q), abs=1e-6)
     assert (hsq.vx, hsq.vy, hsq.vz) == (44, 63, 0)  # cm/s NED
     assert hsq.alt == 496000  # mm AMSL: PX4 SITL home 488 m + 8 m
-    assert abs(hsq.zacc) < 50 and abs(hsq.xacc) < 50  # kinematic acceleration, mG: about 0.03 g
+    # kinematic acceleration NED in m/s^2 x 1000 (as PX4 reads it): held on the reference, about 0.3 m/s^2
+    assert abs(hsq.zacc) < 500 and abs(hsq.xacc) < 500
 
     sensor = sensors[0]
     assert sensor.zacc == pytest.approx(-9.81, abs=0.05)  # specific force up (FLU) = -z in FRD
@@ -240,7 +244,8 @@ def test_tcp_handshake_and_flight(tmp_path):
         assert sim.wait() == 0
         summary = sim.summary()
         link.close()
-    assert summary["steps"] == 25 and summary["commands"]["received"] == 25
+    assert summary["commanded_steps"] == 25 and summary["commands"]["received"] == 25
+    assert summary["freewheel_samples"] == 1 and summary["autopilot"] == {"sysid": 1, "compid": 1}
     assert ctl.of_type("HEARTBEAT")[0].get_srcComponent() == 200
     [tlog] = log_dir.glob("*.tlog")  # the link, both ways, readable by pymavlink
     from pymavlink import mavutil
@@ -269,12 +274,13 @@ def test_lockstep_one_sample_per_command_and_truth_scoring(tmp_path):
         s = sim.summary()
         ctl.link.close()
     times = [m.time_usec for m in ctl.of_type("HIL_SENSOR")]
-    resent_step0 = times.count(0) - 1  # only sample 0 may be re-sent (if our answer was slow)
-    assert times[resent_step0:] == [k * PERIOD_US for k in range(n + 1)]
+    assert times == [k * PERIOD_US for k in range(1, n + 2)]  # lockstep from the first sample, never re-sent
     assert [m.time_usec for m in ctl.of_type("ODOMETRY")] == times
-    assert ctl.answered == times[resent_step0:]  # the final sample (t = duration) too, unused
-    assert sorted({m.time_usec for m in ctl.of_type("HIL_GPS")}) == [0, 100_000, 200_000, 300_000, 400_000]
-    assert s["steps"] == n and s["physics_steps"] == 4 * n and s["duration_s"] == pytest.approx(0.4)
+    assert ctl.answered == times  # the final sample (t = duration) too, unused
+    gps = [m.time_usec for m in ctl.of_type("HIL_GPS")]  # UTC: the run's start on the wall clock + sim time
+    assert len(gps) == 5 and [b - a for a, b in zip(gps, gps[1:])] == [100_000] * 4
+    assert abs(gps[0] - PERIOD_US - (time.time() * 1e6 - s["wall_s"] * 1e6)) < 5e6
+    assert s["steps"] == n + 1 and s["commanded_steps"] == n and s["physics_steps"] == 4 * (n + 1)
     assert s["commands"] == {"received": n, "stale": 0, "duplicate": 0, "future": 0, "invalid": 0}
     assert s["scored_steps"] == n and s["rmse_position"] < 1e-5
     assert s["missed_deadlines"] is None and s["end"] == "completed"
@@ -296,11 +302,11 @@ def test_ground_start_disarmed_or_zero_stays_on_the_ground(tmp_path):
         s = sim.summary()
         ctl.link.close()
     odo = ctl.of_type("ODOMETRY")[-1]
-    assert odo.time_usec == 1_200_000
+    assert odo.time_usec == 1_204_000  # one freewheeling sample, then 300 commanded
     assert (odo.x, odo.y, odo.z) == pytest.approx((math.sqrt(2.0), 0.0, 0.0), abs=1e-6)  # float32
     assert odo.z == 0.0
     assert ctl.of_type("HIL_SENSOR")[-1].zacc == pytest.approx(-9.81, abs=1e-4)
-    assert s["touchdown"] is None and s["steps"] == 300
+    assert s["touchdown"] is None and s["commanded_steps"] == 300
 
 
 def test_lockstep_is_deterministic_for_a_seed(tmp_path):
@@ -355,7 +361,7 @@ def test_bad_input_is_counted_and_the_run_goes_on(tmp_path):
     dropped = s["dropped_packets"]
     for reason in ("garbage", "truncated", "bad_crc", "unknown_msgid", "wrong_sysid", "wrong_peer"):
         assert dropped[reason] == 1, (reason, dropped)
-    assert s["steps"] == n and s["commands"]["received"] == n
+    assert s["commanded_steps"] == n and s["commands"]["received"] == n
 
 
 def test_invalid_controls_are_clipped_and_counted(tmp_path):
@@ -364,38 +370,42 @@ def test_invalid_controls_are_clipped_and_counted(tmp_path):
     with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--duration", "0.2", "--quiet") as sim:
         ctl = udp_controller(port)
         ctl.connect()
-        ctl.fly(sim, lambda m: (bad[m.time_usec // PERIOD_US % 3], 129) if m.time_usec < 3 * PERIOD_US
+        ctl.fly(sim, lambda m: (bad[(m.time_usec // PERIOD_US - 1) % 3], 129) if m.time_usec < 4 * PERIOD_US
                 else ([HOVER] * 4, 129))
         assert sim.wait() == 0
         s = sim.summary()
         ctl.link.close()
-    assert s["commands"]["invalid"] == 3 and s["steps"] == 50
+    assert s["commands"]["invalid"] == 3 and s["commanded_steps"] == 50
     assert s["saturation_fraction"] == pytest.approx(3 / 50)
     assert all(math.isfinite(c) for m in ctl.of_type("ODOMETRY") for c in (m.x, m.y, m.z))
 
 
 # ---- real time -------------------------------------------------------------------------------
 
-def test_real_time_holds_until_the_first_command_then_keeps_the_schedule(tmp_path):
+def test_real_time_freewheels_until_the_first_command_then_keeps_the_schedule(tmp_path):
     port = free_port()
     with sim_bridge(tmp_path, "--udp", str(port), "--rate", str(RATE_HZ), "--duration", "0.6",
                     "--quiet") as sim:
         ctl = udp_controller(port)
         ctl.connect()
-        t_end = time.monotonic() + 0.2
-        while time.monotonic() < t_end:  # no command yet: held at sample 0
+        t0 = time.monotonic()
+        t_end = t0 + 0.4
+        while time.monotonic() < t_end:  # no command yet: freewheeling, time advancing in real time
             ctl.pump(0.02)
         held = ctl.of_type("HIL_SENSOR")
-        assert len(held) >= 5 and {m.time_usec for m in held} == {0}
+        assert [m.time_usec for m in held] == [PERIOD_US * (k + 1) for k in range(len(held))]
+        assert 0.4 * RATE_HZ * 0.5 < len(held) <= 0.4 * RATE_HZ * 1.1 + 5  # paced at the sample rate
+        odo = [(m.x, m.y, m.z) for m in ctl.of_type("ODOMETRY")]
+        assert len(set(odo)) == 1  # an airborne start is held at its initial state
         t0 = time.monotonic()
         ctl.fly(sim, hover)
         wall = time.monotonic() - t0
         assert sim.wait() == 0
         s = sim.summary()
         ctl.link.close()
-    times = sorted({m.time_usec for m in ctl.of_type("HIL_SENSOR")})
-    assert times == [k * PERIOD_US for k in range(151)]
-    assert s["steps"] == 150 and s["mode"] == "realtime"
+    times = [m.time_usec for m in ctl.of_type("HIL_SENSOR")]
+    assert times == [k * PERIOD_US for k in range(1, len(times) + 1)]
+    assert s["commanded_steps"] == 150 and s["mode"] == "realtime"
     assert isinstance(s["missed_deadlines"], int) and s["missed_deadlines"] <= s["steps"]
     assert wall > 0.5  # paced by the wall clock, not as fast as possible
 
@@ -470,25 +480,31 @@ def test_parameter_port_lists_reads_and_sets_the_simulators_parameters_live(tmp_
         ctl.link.close()
 
 
-def test_lockstep_resends_the_awaited_sample_so_a_lost_answer_only_delays(tmp_path):
-    """The controller leaves sample 10 unanswered (as if its answer were lost): sim_bridge sends it
-    again after LOCKSTEP_RESEND_S, the re-send is answered, and the run completes."""
+def test_a_missing_lockstep_answer_costs_a_bounded_wait_and_a_counted_step(tmp_path):
+    """The controller leaves sample 10 unanswered (as if its answer were lost): sim_bridge waits
+    SIM_LOCKSTEP_T, steps on with the last command (counted), and never sends a timestamp twice."""
     n = 20
     port = free_port()
-    with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--duration", str(n / RATE_HZ), "--quiet") as sim:
+    params = tmp_path / "short.params"
+    params.write_text("1\t200\tSIM_LOCKSTEP_T\t0.2\t9\n")
+    with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--duration", str(n / RATE_HZ), "--quiet",
+                    "--params", str(params)) as sim:
         ctl = udp_controller(port)
         ctl.connect()
         deadline = time.monotonic() + WAIT_S
+        seen_10 = None
         with contextlib.suppress(LinkClosedError):
             while sim.proc.poll() is None:
                 assert time.monotonic() < deadline
-                ctl.pump(0.02)  # read only
-                copies = [m for m in ctl.of_type("HIL_SENSOR") if m.time_usec == 10 * PERIOD_US]
-                if len(copies) == 1 and ctl.latest["HIL_SENSOR"].time_usec == 10 * PERIOD_US:
-                    continue  # the first copy of sample 10 goes unanswered
+                ctl.pump(0.01)  # read only
+                if ctl.latest.get("HIL_SENSOR") is not None and ctl.latest["HIL_SENSOR"].time_usec == 11 * PERIOD_US:
+                    seen_10 = seen_10 or time.monotonic()
+                    continue  # sample 10 (time 11 periods: one freewheeling sample first) goes unanswered
                 ctl.pump(0.0, hover)
         assert sim.wait() == 0
         s = sim.summary()
         ctl.link.close()
-    assert s["end"] == "completed" and s["steps"] == n and s["resent_samples"] >= 1
-    assert [m.time_usec for m in ctl.of_type("HIL_SENSOR")].count(10 * PERIOD_US) >= 2
+    times = [m.time_usec for m in ctl.of_type("HIL_SENSOR")]
+    assert times == [k * PERIOD_US for k in range(1, n + 2)]  # never re-sent, nothing skipped
+    assert s["end"] == "completed" and s["commanded_steps"] == n and s["lockstep_timeouts"] == 1
+    assert s["commands"]["received"] == n - 1

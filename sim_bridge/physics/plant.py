@@ -52,7 +52,8 @@ class Plant:
         else:
             hover = rotor_command(vehicle.mass * GRAVITY_MPS2 / 4.0, vehicle.thrust_max)
         # after the motor lag: normalised rotor speeds (T = T_max u^2), or rad/s (rotor-speed curve)
-        self.rotor_speed = [hover] * 4
+        self.on_ground = self.state[2] <= 0.0
+        self.rotor_speed = [0.0 if self.on_ground else hover] * 4  # a ground start: rotors at rest
         self._lag_dt = self._lag_gain = self._lag_gain_down = None  # 1 - exp(-dt / tau), for the last dt
         self.on_ground = self.state[2] <= 0.0
         self.touchdown: Touchdown | None = None
