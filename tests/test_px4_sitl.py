@@ -1,0 +1,41 @@
+"""A real PX4 SITL on sim_bridge (tools/px4_sitl.py): only where a PX4 build is given
+(PX4_SITL_DIR = a px4_sitl_default build directory); skipped, with the reason, elsewhere (CI).
+PX4 binds UDP ports on every interface: PX4_SITL_ISOLATE=1 runs it in its own network namespace."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.e2e
+
+ROOT = Path(__file__).resolve().parent.parent
+PX4 = os.environ.get("PX4_SITL_DIR")
+
+
+def test_help_and_a_missing_build_are_one_line_errors():
+    out = subprocess.run([sys.executable, "tools/px4_sitl.py", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0 and "--px4" in out.stdout
+    env = {k: v for k, v in os.environ.items() if k not in ("PX4_SITL_DIR", "PX4_SITL_ISOLATE", "PX4_SITL_WRAP")}
+    out = subprocess.run([sys.executable, "tools/px4_sitl.py"], cwd=ROOT, capture_output=True, text=True, env=env)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "PX4_SITL_DIR" in out.stderr
+    out = subprocess.run([sys.executable, "tools/px4_sitl.py", "--px4", "/nonexistent"], cwd=ROOT, capture_output=True,
+                         text=True, env=env)
+    assert out.returncode == 2 and "not a PX4 SITL build" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.skipif(not PX4, reason="no PX4 build: set PX4_SITL_DIR to a px4_sitl_default build directory")
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_real_px4_boots_arms_takes_off_holds_lands_and_disarms(tmp_path, mode):
+    cmd = [sys.executable, "tools/px4_sitl.py", "--px4", PX4, "--quiet", "--json", str(tmp_path / "r.json"),
+           "--out", str(tmp_path / "run")]
+    if mode == "realtime":
+        cmd.append("--realtime")
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["hold_error_p95_m"] <= 0.5 and r["disarmed_by_itself"]
