@@ -58,6 +58,7 @@ POLL_S = 0.05                # longest select() wait: stop requests and timeouts
 # sample 2 would decide where lockstep starts, and a flight would not be the same flight twice.
 # PX4, which sends nothing for seconds, just starts this much later.
 FIRST_ANSWER_WAIT_S = 0.25
+MAX_SILENT_PEER_S = 2.0      # ... counted from the peer's first message, or this long after a silent TCP accept
 SLIP_LIMIT_S = 0.05          # real time: further behind the schedule than this, re-base it
 HEARTBEAT_PERIOD_US = 1_000_000
 PROGRESS_PERIOD_US = 5_000_000
@@ -120,6 +121,7 @@ class VehicleEndpoint:
         self._latest_us = -1
         self._fresh = False
         self._first_command = None        # the message that ended the freewheeling
+        self._first_message_wall = None   # when the peer's first valid message arrived
         self._commanded = False           # a first command arrived (the loss watchdog is armed)
         self._motors_cut = False
         self.command_losses: list[dict] = []
@@ -127,6 +129,7 @@ class VehicleEndpoint:
         self.missed_deadlines = self.schedule_slips = 0
         self.autopilot: dict | None = None
         self.message_intervals = 0
+        self._hsq_interval_us = None
         # scoring
         self._target_nwu = None
         self.targets = self._scored = self.saturated = 0
@@ -156,6 +159,8 @@ class VehicleEndpoint:
                       f"freewheeling until its first command")
             self.composer = SampleComposer(self.link.mav, self.sim, self._period_us, self.config.home,
                                            int(time.time() * 1e6))
+            if self._hsq_interval_us is not None:  # asked for before the first sample (PX4 asks on connect)
+                self.composer.set_interval(self._hsq_interval_us)
             self.link.send(heartbeat_msg(self.link.mav))
             self._last_heartbeat_wall = time.monotonic()
             self._next_heartbeat_us = HEARTBEAT_PERIOD_US
@@ -206,8 +211,16 @@ class VehicleEndpoint:
                     next_tick = now
                 next_tick += period_s
                 self._freewheel_step()
-                if self.k == 1:
-                    next_tick += grace
+                if self.k == 1 and grace > 0.0:  # a lockstep answer to sample 1: its grace from the
+                    # peer's first message (over TCP the connection comes before the controller speaks)
+                    accepted = time.monotonic()
+                    while self._first_command is None and not self._stop:
+                        now = time.monotonic()
+                        heard = self._first_message_wall
+                        if now >= (accepted + MAX_SILENT_PEER_S if heard is None else max(heard, accepted) + grace):
+                            break
+                        self._dispatch(link.poll(0.005))
+                    next_tick = time.monotonic()
                 if now - self._last_heartbeat_wall >= 1.0:
                     link.send(heartbeat_msg(link.mav))
                     self._last_heartbeat_wall = now
@@ -393,6 +406,7 @@ class VehicleEndpoint:
             msg_id = msg.id
             if self.autopilot is None:
                 self._lock_sysid(msg)
+                self._first_message_wall = time.monotonic()
             if msg_id == _ID_CONTROLS:
                 if msg.time_usec == self._sent_sample_us and self._sent_ns is not None:
                     self.roundtrip_us.add((t_ns - self._sent_ns) * 1e-3)  # first answer to what we sent

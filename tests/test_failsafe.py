@@ -335,7 +335,7 @@ def test_sigterm_mid_flight_logs_every_step_and_zeroes_the_motors(tmp_path):
     rows = (log / "controller.csv").read_text().splitlines()
     assert len(rows) == s["steps"] + 1
     times = [int(r.split(",")[1]) for r in rows[1:]]
-    assert times == [4000 * k for k in range(len(times))]  # every step, none missing, to the last
+    assert times == [4000 * (k + 1) for k in range(len(times))]  # every step, none missing, to the last
     last = rows[-1].split(",")
     header = rows[0].split(",")
     assert [float(last[header.index(f"u{i}")]) for i in range(1, 5)] == [0.0] * 4  # motors to zero

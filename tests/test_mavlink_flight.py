@@ -73,7 +73,7 @@ def test_lockstep_flight_matches_the_in_process_runner(lockstep_flight):
 
 def test_lockstep_is_one_command_per_sample(lockstep_flight):
     fc, sim, _, _ = lockstep_flight
-    assert sim["commands"]["received"] == sim["steps"] == fc["steps"]
+    assert sim["commands"]["received"] == sim["commanded_steps"] == fc["steps"]
     assert sim["commands"]["stale"] == 0 and sim["commands"].get("duplicate", 0) == 0
     assert fc["stale_samples"] == 0 and fc["loop"]["skipped_samples"] == 0
 

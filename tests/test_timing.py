@@ -84,7 +84,7 @@ def test_real_time_keeps_an_absolute_schedule(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     fc, sim = json.loads(fc_json.read_text()), json.loads(sim_json.read_text())
-    assert sim["steps"] == 3000 and sim["mode"] == "realtime"
+    assert sim["commanded_steps"] == 3000 and sim["mode"] == "realtime"
     assert isinstance(sim["missed_deadlines"], int) and isinstance(fc["loop"]["missed_deadlines"], int)
     assert fc["loop"]["rate_hz"] > 200.0  # it acts on the newest sample; a loaded machine skips some
     stepping_wall = sim["wall_s"]
