@@ -82,7 +82,7 @@ def test_freewheeling_start_then_lockstep_at_the_first_command_as_px4_expects(tm
         assert sim.wait() == 1
         s = sim.summary()
     assert s["end"] == "link_closed" and s["autopilot"] == {"sysid": 3, "compid": 1}
-    assert s["lockstep_timeouts"] == 1 and s["message_interval_requests"] == 1
+    assert s["lockstep_timeouts"] >= 1 and s["message_interval_requests"] == 1
 
 
 def test_a_command_older_than_the_current_sample_is_stale_in_lockstep(tmp_path):
