@@ -27,7 +27,7 @@ import math
 from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.geometry import rotor_thrust
+from flightctl.geometry import motor_curve_from_params
 
 WIDEN_WHEN_LANDED = 2.5   # PX4: thresholds widen once landed, against a false take-off
 DESCENT_FACTOR = 1.1      # PX4: a descent is commanded at 1.1 LNDMC_Z_VEL_MAX or faster
@@ -60,7 +60,7 @@ class LandState:
 
 
 class LandDetector:
-    """See the module docstring; ``params`` are flightctl's (LNDMC_, LND_, VEH_MASS, MOT_T_MAX)."""
+    """See the module docstring; ``params`` are flightctl's (LNDMC_, LND_, VEH_MASS, the MOT_ curve)."""
 
     def __init__(self, params, landed: bool = True):
         self.apply_params(params)
@@ -71,7 +71,7 @@ class LandDetector:
         self.xy_vel_max = float(params["LNDMC_XY_VEL_MAX"])
         self.rot_max = math.radians(float(params["LNDMC_ROT_MAX"]))
         self.trig_time = float(params["LNDMC_TRIG_TIME"])
-        self.thrust_max = float(params["MOT_T_MAX"])
+        self.motor = motor_curve_from_params(params)
         hover_total = float(params["VEH_MASS"]) * GRAVITY_MPS2
         self.low_thrust = float(params["LND_LOW_THR"]) * hover_total   # N, total
         self.min_thrust = float(params["LND_MIN_THR"]) * hover_total
@@ -89,7 +89,8 @@ class LandDetector:
 
     def total_thrust(self, rotor_commands) -> float:
         """N: the rotors' commanded thrust (the motor curve of flightctl.geometry)."""
-        return sum(rotor_thrust(u, self.thrust_max) for u in rotor_commands)
+        thrust = self.motor.thrust
+        return sum(thrust(u) for u in rotor_commands)
 
     def update(self, t: float, armed: bool, measurement, thrust_n: float, reference_climb_mps: float) -> LandState:
         """One step at time ``t`` (s): the estimate (NWU velocity, FLU rates), the total thrust

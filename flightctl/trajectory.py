@@ -332,12 +332,18 @@ _NAV_WAYPOINT, _NAV_LAND, _NAV_TAKEOFF = 16, 21, 22
 _FRAME_GLOBAL, _FRAME_GLOBAL_RELATIVE_ALT = 0, 3
 
 
-def leg_time(distance_m: float, speed: float, envelope: "Envelope") -> float:
-    """The shortest time (s, at least 1) of a rest-to-rest leg of ``distance_m`` whose peaks stay
-    within ``speed`` (m/s) and the envelope's acceleration and jerk (:data:`SIGMA_PEAKS`)."""
-    d = abs(distance_m)
-    return max(1.0, SIGMA_PEAKS[1] * d / speed, math.sqrt(SIGMA_PEAKS[2] * d / min(
-        envelope.acc_hor_max, envelope.acc_up_max, envelope.acc_down_max)), (SIGMA_PEAKS[3] * d / envelope.jerk_max) ** (1 / 3))
+def leg_time(start: Vec3, end: Vec3, speed: float, envelope: "Envelope") -> float:
+    """The shortest time (s, at least 1) of a rest-to-rest leg from ``start`` to ``end`` whose
+    peaks (:data:`SIGMA_PEAKS`) stay within the horizontal ``speed`` (m/s) and the envelope's
+    climb and descent rates, accelerations and jerk."""
+    e = envelope
+    h = math.hypot(end[0] - start[0], end[1] - start[1])
+    dz = end[2] - start[2]
+    v, a, j = SIGMA_PEAKS[1], SIGMA_PEAKS[2], SIGMA_PEAKS[3]
+    return max(1.0, v * h / min(speed, e.xy_vel_max), v * max(dz, 0.0) / e.z_vel_max_up,
+               v * max(-dz, 0.0) / e.z_vel_max_dn, math.sqrt(a * h / e.acc_hor_max),
+               math.sqrt(a * abs(dz) / min(e.acc_up_max, e.acc_down_max)),
+               (j * math.hypot(h, dz) / e.jerk_max) ** (1.0 / 3.0))
 
 
 def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
@@ -375,7 +381,7 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
     def go_to(point: Vec3) -> None:
         distance = math.dist(points[-1], point)
         if distance > 1e-6:
-            times.append(times[-1] + leg_time(distance, cruise_speed, envelope))
+            times.append(times[-1] + leg_time(points[-1], point, cruise_speed, envelope))
             points.append(point)
             labels.append(where)
 

@@ -1,4 +1,5 @@
-"""Reference trajectories: the paper's mission (eq 34-35), minimum-snap waypoints, file loaders."""
+"""Reference trajectories: the paper's mission (eq 34-35), straight rest-to-rest waypoint legs, the
+vehicle's envelope, file loaders."""
 from __future__ import annotations
 
 import json
@@ -6,10 +7,11 @@ import math
 
 import numpy as np
 import pytest
-from numpy.polynomial import Polynomial
 
-from flightctl.trajectory import (TRAJECTORIES, EARTH_RADIUS_M, Hover, PaperTrajectory,
-                                  Reference, Step, Waypoints, load_qgc_plan, load_waypoint_csv,
+from flightctl.control.types import Reference
+from flightctl.param_decls import default_params
+from flightctl.trajectory import (SIGMA_PEAKS, TRAJECTORIES, EARTH_RADIUS_M, Envelope, Hover, PaperTrajectory, Step,
+                                  Waypoints, check_envelope, leg_time, load_qgc_plan, load_waypoint_csv,
                                   make_trajectory)
 
 pytestmark = pytest.mark.unit
@@ -83,7 +85,7 @@ def test_hover_and_step():
         Hover(position=(0.0, 1.0))
 
 
-# --- minimum-snap waypoints -------------------------------------------------------------------
+# --- waypoints: straight rest-to-rest legs ----------------------------------------------------
 
 TIMES = (0.0, 2.0, 5.0, 6.0, 9.0)
 POSITIONS = ((0.0, 0.0, 0.0), (1.0, 2.0, 3.0), (4.0, 0.0, 1.0), (4.0, 4.0, 4.0), (0.0, 1.0, 2.0))
@@ -95,49 +97,69 @@ def path():
     return Waypoints(TIMES, POSITIONS, YAWS)
 
 
-def test_waypoints_pass_through_each_waypoint_at_its_time(path):
+def test_waypoints_pass_through_each_waypoint_at_its_time_at_rest(path):
     assert path.duration == TIMES[-1]
     for t, position, yaw in zip(TIMES, POSITIONS, YAWS):
-        assert path.sample(t).position == pytest.approx(position, abs=1e-9)
-        assert path.sample(t).yaw == pytest.approx(yaw, abs=1e-9)
-
-
-def test_waypoints_start_and_end_at_rest(path):
-    for t in (TIMES[0], TIMES[-1]):
-        reference = path.sample(t)
-        for name in ("velocity", "acceleration", "jerk"):
-            assert getattr(reference, name) == pytest.approx((0, 0, 0), abs=1e-9), (t, name)
-        assert reference.yaw_rate == pytest.approx(0.0, abs=1e-9)
+        r = path.sample(t)
+        assert r.position == pytest.approx(position, abs=1e-9)
+        assert r.yaw == pytest.approx(yaw, abs=1e-9)
+        for name in ("velocity", "acceleration", "jerk"):  # stops at every waypoint
+            assert getattr(r, name) == pytest.approx((0, 0, 0), abs=1e-9), (t, name)
     assert path.sample(-1.0) == Reference(POSITIONS[0], (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert path.sample(100.0).position == POSITIONS[-1]
     assert path.sample(100.0).snap == (0.0, 0.0, 0.0)
 
 
-def test_waypoints_continuous_up_to_snap_at_interior_waypoints(path):
+def test_waypoints_are_continuous_to_the_jerk_and_the_snap_steps(path):
     eps = 1e-9
     for t in TIMES[1:-1]:
         left, right = path.sample(t - eps), path.sample(t + eps)
-        for name in DERIVATIVE_CHAIN:
-            assert getattr(left, name) == pytest.approx(getattr(right, name), abs=1e-6), (t, name)
-        assert left.yaw_acceleration == pytest.approx(right.yaw_acceleration, abs=1e-6)
-    # not trivially so: the path really moves and accelerates at the interior waypoints
-    assert max(abs(v) for v in path.sample(TIMES[1]).snap) > 1.0
+        for name in ("position", "velocity", "acceleration", "jerk"):
+            assert getattr(left, name) == pytest.approx(getattr(right, name), abs=1e-4), (t, name)
+    # the snap steps at a waypoint (840 dp / T^4 of the leg out, against -840 dp / T^4 in): the
+    # price of stopping there
+    t = TIMES[1]
+    leg_out = np.subtract(POSITIONS[2], POSITIONS[1]) * 840.0 / (TIMES[2] - TIMES[1]) ** 4
+    leg_in = np.subtract(POSITIONS[1], POSITIONS[0]) * -840.0 / (TIMES[1] - TIMES[0]) ** 4  # sigma""(1) = -840
+    assert path.sample(t + eps).snap == pytest.approx(tuple(leg_out), rel=1e-6)
+    assert path.sample(t - eps).snap == pytest.approx(tuple(leg_in), rel=1e-6)
 
 
-def test_minimum_snap_optimum_has_its_natural_continuity(path):
-    """At the optimum, the 5th and 6th derivatives are continuous too (Euler-Lagrange
-    conditions), which the constraints (continuity to the 4th) do not impose."""
-    for i in range(len(TIMES) - 2):
-        duration = TIMES[i + 1] - TIMES[i]
-        for axis in range(4):
-            left = Polynomial(path.polynomials[i][axis])
-            right = Polynomial(path.polynomials[i + 1][axis])
-            for order in (5, 6):
-                assert left.deriv(order)(duration) == pytest.approx(right.deriv(order)(0.0),
-                                                                    rel=1e-6, abs=1e-6)
-    # the 7th is not continuous: the check above does tell polynomials apart
-    assert Polynomial(path.polynomials[0][0]).deriv(7)(0.0) != pytest.approx(
-        Polynomial(path.polynomials[1][0]).deriv(7)(0.0), rel=1e-3)
+def test_the_reference_never_leaves_the_box_of_two_consecutive_waypoints():
+    """Randomly timed, randomly placed waypoints (the minimum-snap path through such a mission
+    swung 4 times beyond its waypoints): every sample stays on the straight segment."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        n = int(rng.integers(3, 8))
+        times = np.cumsum(rng.uniform(0.3, 12.0, n))
+        points = rng.uniform(-5.0, 5.0, (n, 3))
+        path = Waypoints(times, points)
+        for i in range(n - 1):
+            lo, hi = np.minimum(points[i], points[i + 1]), np.maximum(points[i], points[i + 1])
+            for t in np.linspace(times[i], times[i + 1], 97):
+                p = np.array(path.sample(t).position)
+                assert np.all(p >= lo - 1e-9) and np.all(p <= hi + 1e-9), (i, t)
+
+
+def test_a_repeated_waypoint_is_a_hold():
+    path = Waypoints((0.0, 8.0, 40.0), ((0, 0, 0), (0, 0, 2.5), (0, 0, 2.5)))
+    for t in np.linspace(8.0, 40.0, 33):
+        r = path.sample(t)
+        assert r.position == pytest.approx((0, 0, 2.5), abs=1e-12) and r.velocity == (0.0, 0.0, 0.0)
+    assert max(path.sample(t).position[2] for t in np.linspace(0, 40, 4001)) == pytest.approx(2.5, abs=1e-12)
+
+
+def test_leg_peaks_are_the_smooth_steps_and_bound_the_samples(path):
+    for i in range(len(TIMES) - 1):
+        v_xy, v_up, v_dn, a_xy, a_z, jerk = path.leg_peaks(i)
+        ts = np.linspace(TIMES[i], TIMES[i + 1], 4001)
+        refs = [path.sample(t) for t in ts]
+        assert max(math.hypot(r.velocity[0], r.velocity[1]) for r in refs) == pytest.approx(v_xy, rel=1e-6)
+        assert max(max(r.velocity[2], 0.0) for r in refs) == pytest.approx(v_up, rel=1e-6, abs=1e-12)
+        assert max(max(-r.velocity[2], 0.0) for r in refs) == pytest.approx(v_dn, rel=1e-6, abs=1e-12)
+        assert max(math.hypot(r.acceleration[0], r.acceleration[1]) for r in refs) == pytest.approx(a_xy, rel=1e-4)
+        assert max(math.dist(r.jerk, (0, 0, 0)) for r in refs) == pytest.approx(jerk, rel=1e-4)
+    assert SIGMA_PEAKS[1] == 35 / 16
 
 
 def test_waypoints_derivatives_match_finite_differences(path):
@@ -146,7 +168,8 @@ def test_waypoints_derivatives_match_finite_differences(path):
 
 
 def test_single_segment_is_the_rest_to_rest_septic():
-    """One leg from rest to rest: p(s) = 35 s^4 - 84 s^5 + 70 s^6 - 20 s^7, s = t / T."""
+    """One leg from rest to rest: p(s) = 35 s^4 - 84 s^5 + 70 s^6 - 20 s^7, s = t / T (the
+    minimum-snap path of one leg: the takeoff climb is unchanged by stopping at waypoints)."""
     leg = Waypoints((0.0, 4.0), ((0.0, 0.0, 0.0), (2.0, -1.0, 3.0)))
     for s in (0.1, 0.25, 0.5, 0.8):
         fraction = 35 * s**4 - 84 * s**5 + 70 * s**6 - 20 * s**7
@@ -161,62 +184,30 @@ def test_yaw_takes_the_short_way_and_stays_wrapped():
     assert all(-math.pi <= turn.sample(t).yaw <= math.pi for t in np.linspace(0, 2, 41))
 
 
-def hermite_nonic(duration, start_derivatives, end_derivatives):
-    """The degree-9 polynomial with given derivatives 0..4 at tau = 0 and tau = duration."""
-    rows, values = [], []
-    for tau, derivatives in ((0.0, start_derivatives), (duration, end_derivatives)):
-        for order, value in enumerate(derivatives):
-            rows.append([math.perm(j, order) * tau ** (j - order) if j >= order else 0.0
-                         for j in range(10)])
-            values.append(value)
-    return Polynomial(np.linalg.solve(np.array(rows), np.array(values)))
+# --- the vehicle's envelope ---------------------------------------------------------------------
 
-
-def integrated_squared_snap(polynomial, duration):
-    snap_squared = (polynomial.deriv(4) ** 2).integ()
-    return snap_squared(duration) - snap_squared(0.0)
-
-
-def hermite_snap_cost(knot_derivatives):
-    """knot_derivatives[k][axis] = (position, velocity, acceleration, jerk, snap) at TIMES[k]."""
-    cost = 0.0
-    for i in range(len(TIMES) - 1):
-        duration = TIMES[i + 1] - TIMES[i]
-        for axis in range(3):
-            polynomial = hermite_nonic(duration, knot_derivatives[i][axis],
-                                       knot_derivatives[i + 1][axis])
-            cost += integrated_squared_snap(polynomial, duration)
-    return cost
-
-
-def test_minimum_snap_beats_other_feasible_interpolants(path):
-    """Other C^4 paths through the same waypoints, at rest at the ends, have more snap."""
-    optimum = sum(integrated_squared_snap(Polynomial(path.polynomials[i][axis]),
-                                          TIMES[i + 1] - TIMES[i])
-                  for i in range(len(TIMES) - 1) for axis in range(3))
-    exact = [[[getattr(path.sample(t), name)[axis] for name in DERIVATIVE_CHAIN]
-              for axis in range(3)] for t in TIMES]
-    # degree-9 Hermite pieces with the optimum's own knot derivatives reproduce it exactly
-    assert hermite_snap_cost(exact) == pytest.approx(optimum, rel=1e-8)
-    rng = np.random.default_rng(7)
-    for _ in range(5):
-        perturbed = [[list(d) for d in knot] for knot in exact]
-        for k in range(len(TIMES)):
-            for axis in range(3):
-                free = range(1, 5) if 0 < k < len(TIMES) - 1 else (4,)  # ends: only snap is free
-                for order in free:
-                    perturbed[k][axis][order] += 0.3 * rng.standard_normal()
-        assert hermite_snap_cost(perturbed) > optimum * 1.001
-    # a plain heuristic: central-difference velocities, zero higher derivatives at the knots
-    heuristic = []
-    for k, (t, position) in enumerate(zip(TIMES, POSITIONS)):
-        if 0 < k < len(TIMES) - 1:
-            velocity = [(POSITIONS[k + 1][a] - POSITIONS[k - 1][a]) / (TIMES[k + 1] - TIMES[k - 1])
-                        for a in range(3)]
-        else:
-            velocity = [0.0, 0.0, 0.0]
-        heuristic.append([[position[a], velocity[a], 0.0, 0.0, 0.0] for a in range(3)])
-    assert hermite_snap_cost(heuristic) > optimum * 1.01
+def test_the_envelope_refuses_what_the_vehicle_cannot_fly_naming_the_leg(tmp_path):
+    ok = tmp_path / "ok.csv"
+    ok.write_text("t,x,y,z\n0,0,0,0\n8,0,0,2.5\n40,0,0,2.5\n")
+    check_envelope(load_waypoint_csv(ok), Envelope())
+    check_envelope(PaperTrajectory(), Envelope())  # the paper's mission fits, sampled
+    far = tmp_path / "far.csv"
+    far.write_text("t,x,y,z\n0,0,0,1\n5,1000000,0,1\n")
+    with pytest.raises(ValueError, match=r"far.csv:2 to .*far.csv:3: peak horizontal speed 4.38e\+05 exceeds MPC_XY_VEL_MAX"):
+        check_envelope(load_waypoint_csv(far), Envelope())
+    under = tmp_path / "under.csv"
+    under.write_text("t,x,y,z\n0,0,0,1\n5,0,0,-3\n")
+    with pytest.raises(ValueError, match=r"under.csv:3: z = -3 m is below home"):
+        check_envelope(load_waypoint_csv(under), Envelope())
+    fast = tmp_path / "fast.csv"
+    fast.write_text("t,x,y,z\n0,0,0,1\n1,2,0,1\n")  # 2 m in 1 s: 4.4 m/s, but 15 m/s^2
+    with pytest.raises(ValueError, match="horizontal acceleration 15 exceeds MPC_ACC_HOR"):
+        check_envelope(load_waypoint_csv(fast), Envelope())
+    with pytest.raises(ValueError, match=r"at t = 0.00 s: z = -1 m is below home"):
+        check_envelope(Hover((0, 0, -1.0), 1.0), Envelope())
+    params = default_params().as_dict()
+    assert Envelope.from_params(params).acc_hor_max == 3.0  # MPC_ACC_HOR, below g tan(0.6) = 6.7
+    assert Envelope.from_params({**params, "GDN_TILT_MAX": 0.1}).acc_hor_max == pytest.approx(9.81 * math.tan(0.1), rel=1e-3)
 
 
 @pytest.mark.parametrize("times, positions, yaws, message", [
@@ -291,14 +282,20 @@ def test_qgc_plan_loader_converts_to_local_nwu(tmp_path):
         plan_item(21, None, None, 0.0)])                      # land where it is
     path = load_qgc_plan(file, cruise_speed=2.0)
     expected = [(0, 0, 0), (0, 0, 10), (north, 0, 10), (north, west, 10), (north, west, 0)]
-    legs = [max(1.0, math.dist(a, b) / 2.0) for a, b in zip(expected, expected[1:])]
+    legs = [leg_time(a, b, 2.0, Envelope()) for a, b in zip(expected, expected[1:])]
     assert path.times == pytest.approx(np.concatenate([[0.0], np.cumsum(legs)]))
     for t, position in zip(path.times, expected):
         assert path.sample(t).position == pytest.approx(position, abs=1e-6)
     assert north == pytest.approx(111.195, abs=1e-3) and west == pytest.approx(-75.835, abs=1e-3)
-    # short legs still take at least 1 s
+    # each leg peaks at the cruise speed (long legs) and within the envelope (every leg)
+    assert path.leg_peaks(1)[0] == pytest.approx(2.0, rel=1e-9)
+    check_envelope(path, Envelope())
+    assert path.labels[1].endswith("mission item 1") and path.labels[-1].endswith("mission item 4")
+    # a short leg is as slow as its jerk needs (52.5 d / T^3 <= MPC_JERK_AUTO), and at least 1 s
     short = load_qgc_plan(write_plan(tmp_path, [plan_item(22, None, None, 0.5)], "s.plan"))
-    assert short.times == (0.0, 1.0)
+    assert short.times == pytest.approx((0.0, (52.5 * 0.5 / 4.0) ** (1 / 3)))
+    tiny = load_qgc_plan(write_plan(tmp_path, [plan_item(22, None, None, 0.01)], "t.plan"))
+    assert tiny.times == (0.0, 1.0)
 
 
 @pytest.mark.parametrize("content, message", [
@@ -311,7 +308,7 @@ def test_qgc_plan_loader_converts_to_local_nwu(tmp_path):
                              "plannedHomePosition": list(HOME)}}), "SimpleItem"),
     (json.dumps({"mission": {"items": [{"type": "SimpleItem", "command": 16, "params": [0, 0]}],
                              "plannedHomePosition": list(HOME)}}), "params"),
-    (json.dumps({"mission": {"items": [], "plannedHomePosition": list(HOME)}}), "at least 2"),
+    (json.dumps({"mission": {"items": [], "plannedHomePosition": list(HOME)}}), "goes nowhere"),
 ])
 def test_qgc_plan_loader_errors_name_the_file(tmp_path, content, message):
     file = tmp_path / "broken.plan"
@@ -331,7 +328,8 @@ def test_make_trajectory_by_name_and_file(tmp_path):
     csv_file.write_text("t,x,y,z\n0,0,0,1\n2,1,0,1\n")
     assert make_trajectory(str(csv_file)).duration == 2.0
     plan = write_plan(tmp_path, [plan_item(22, None, None, 4.0)])
-    assert make_trajectory(str(plan), cruise_speed=0.5).duration == pytest.approx(8.0)
+    assert make_trajectory(str(plan), cruise_speed=0.5).duration == pytest.approx(
+        leg_time((0, 0, 0), (0, 0, 4.0), 0.5, Envelope()))
     with pytest.raises(ValueError, match="unknown trajectory"):
         make_trajectory("figure8")
     with pytest.raises(ValueError, match="bad options"):
