@@ -145,6 +145,13 @@ class GroundStation(GcsPort):
                 for msg in self._build(stream, loop):
                     self.link.send(msg)
 
+    def farewell(self, loop) -> None:
+        """The flight is over: one last HEARTBEAT (disarmed, or armed in its last mode) so the
+        ground station sees the final state rather than a silence."""
+        if self.gcs_system is not None:
+            for msg in self._build(self._streams["HEARTBEAT"], loop):
+                self.link.send(msg)
+
     # --- dispatch -----------------------------------------------------------------------------
     def _handle(self, msg, loop, now: float) -> None:
         first = self.gcs_system is None
@@ -302,9 +309,7 @@ class GroundStation(GcsPort):
 
     def _build_heartbeat(self, loop) -> list:
         """PX4's custom-mode encoding of the flight mode; CRITICAL in failsafe (messages.heartbeat_fields)."""
-        modes = getattr(loop, "modes", None)
-        mode = Mode.DISARMED if modes is None else modes.mode
-        return [self.link.mav.heartbeat_encode(*messages.heartbeat_fields(mode, loop.armed))]
+        return [self.link.mav.heartbeat_encode(*messages.heartbeat_fields(loop.modes.mode, loop.armed))]
 
     def _build_sys_status(self, loop) -> list:
         """Control functions present; enabled while armed; unhealthy if the estimates went
@@ -353,7 +358,7 @@ class GroundStation(GcsPort):
 
     def _build_position_target_local_ned(self, loop) -> list:
         position, velocity, acceleration = messages.target_fields(loop.last_output.reference)
-        landing = getattr(loop, "modes", None) is not None and loop.modes.mode is Mode.LAND
+        landing = loop.modes.mode is Mode.LAND
         return [self.link.mav.position_target_local_ned_encode(
             self._time_ms(loop), mavlink.MAV_FRAME_LOCAL_NED,
             messages.TARGET_TYPE_MASK_LANDING if landing else messages.TARGET_TYPE_MASK_PVA,

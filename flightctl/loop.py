@@ -288,7 +288,7 @@ class FlightLoop:
         self._in_step = True
         modes.on_step(t + dt >= self._takeoff_end, t + dt > trajectory.duration - 1e-9, self._mission_ends_on_ground,
                       self._mission_truncated, (t - self._landed_since) if landed and self._landed_since is not None else 0.0,
-                      t - self._ground_since, self.params)
+                      t + dt - self._ground_since, self.params)
         self._in_step = False
         if not modes.flying:
             commands = ZERO4
@@ -553,6 +553,8 @@ class FlightLoop:
                     self._service_gcs()
         except LinkClosedError as exc:
             self._finish("link_closed", f"vehicle link closed: {exc}")
+        if self.gcs is not None:
+            self.gcs.farewell(self)
         return self.summary()
 
     def _run_synchronous(self) -> dict:

@@ -194,6 +194,7 @@ class ModeMachine:
         self.resume_mode = Mode.MISSION  # what a hold returns to
         self.history: list[tuple[Mode, Mode, str]] = []
         self.mission_completed = False
+        self.takeoff_pending = False     # a takeoff asked for in GROUND, waiting for the spool-up
 
     @property
     def mode(self) -> Mode:
@@ -213,6 +214,7 @@ class ModeMachine:
         if new is old:
             return
         self.mode = new
+        self.takeoff_pending = False
         self.history.append((old, new, reason))
         self._on_change(old, new, reason)
 
@@ -245,8 +247,9 @@ class ModeMachine:
             self._go(Mode.DISARMED, "disarmed by the ground station (forced)")
             return True, "disarmed (forced)"
         if command in ("takeoff", "mission_start"):
-            if mode is Mode.GROUND:
-                self._go(Mode.TAKEOFF, "taking off")
+            if mode is Mode.GROUND:  # after the spool-up (COM_SPOOLUP_TIME since arming): on_step
+                self.takeoff_pending = True
+                return True, "taking off after the spool-up"
             elif mode is Mode.HOLD:
                 self._go(self.resume_mode, "hold ended: resuming the mission")
             elif mode not in (Mode.TAKEOFF, Mode.MISSION):
@@ -270,11 +273,16 @@ class ModeMachine:
 
     def on_step(self, takeoff_done: bool, trajectory_done: bool, ends_on_ground: bool,
                 truncated: bool, landed_for_s: float, idle_for_s: float, params) -> None:
-        """After a control step: the climb reached the mission; the mission ended (on the ground,
-        cut by a --duration limit, or in the air); a landing is over (landed for
-        COM_DISARM_LAND); the vehicle waited armed on the ground too long (COM_DISARM_PRFLT)."""
+        """After a control step: the spool-up after arming is over (COM_SPOOLUP_TIME, PX4's: the
+        motors idle that long before a takeoff); the climb reached the mission; the mission
+        ended (on the ground, cut by a --duration limit, or in the air); a landing is over
+        (landed for COM_DISARM_LAND); the vehicle waited armed on the ground too long
+        (COM_DISARM_PRFLT).  ``idle_for_s``: time since the vehicle was armed on the ground."""
         mode = self.mode
-        if mode is Mode.TAKEOFF and takeoff_done:
+        if mode is Mode.GROUND and self.takeoff_pending:
+            if idle_for_s >= float(params["COM_SPOOLUP_TIME"]):
+                self._go(Mode.TAKEOFF, "taking off")
+        elif mode is Mode.TAKEOFF and takeoff_done:
             self._go(Mode.MISSION, "takeoff complete")
         elif mode is Mode.MISSION and trajectory_done:
             self.mission_completed = True

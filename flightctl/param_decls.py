@@ -168,6 +168,7 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           "PX4's 30 % of the range from MPC_THR_MIN to hover, our controllers' minimum thrust being zero."),
     _real("LND_MIN_THR", 0.1, 0.0, 1.0, "-", "Land detector: thrust below this fraction of hover is minimal (maybe landed)"),
     _real("COM_DISARM_LAND", 2.0, 0.0, 20.0, "s", "Disarm this long after landing"),
+    _real("COM_SPOOLUP_TIME", 1.0, 0.0, 30.0, "s", "Motors idle this long after arming before a takeoff (PX4's spool-up)"),
     _real("COM_DISARM_PRFLT", 10.0, 0.0, 600.0, "s", "Disarm when armed on the ground this long without taking off (0: never)"),
     # --- FLT: what a flight must stay within to count as completed -----------------------------
     _real("FLT_ERR_MAX", 2.0, 0.01, 1000.0, "m", "Largest position error of the mission (measured) for a completed flight"),

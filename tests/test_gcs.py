@@ -12,6 +12,7 @@ from collections import deque
 from types import SimpleNamespace
 
 import pytest
+from pymavlink import mavutil
 
 from flightctl import frames
 from flightctl.control.types import (AttitudeReference, ControllerStatus, ControlOutput, LearningLoopStatus,
@@ -20,6 +21,7 @@ from flightctl.gcs import GroundStation, landed_state, pwm_us
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import LoopStats
 from flightctl.messages import StateSample
+from flightctl.modes import Mode
 from flightctl.param_decls import DECLARATIONS
 from flightctl.params import Param, ParamSet
 from flightctl.rotations import euler_to_quat
@@ -35,7 +37,8 @@ class FakeLoop:
     """What GroundStation.service reads from a FlightLoop, with a known state, plus request()."""
 
     def __init__(self):
-        self.armed = False
+        self.modes = SimpleNamespace(mode=Mode.DISARMED)
+        self.land = SimpleNamespace(state=SimpleNamespace(landed=True))
         self.t0_usec = 1_000_000
         quaternion = euler_to_quat(0.0, 0.0, 0.3)  # yawed 0.3 rad towards the west (NWU)
         self.last_sample = StateSample(3_500_000, Measurement((1.0, 2.0, 3.0), (0.4, 0.5, 0.6), quaternion,
@@ -57,6 +60,14 @@ class FakeLoop:
         self.mission = SimpleNamespace(duration=30.0)
         self.requests: list[str] = []
         self.answers: dict[str, tuple[bool, str]] = {}
+
+    @property
+    def armed(self) -> bool:
+        return self.modes.mode is not Mode.DISARMED
+
+    def fly(self, mode: Mode = Mode.MISSION) -> None:
+        """Armed and in the air in ``mode``."""
+        self.modes.mode, self.land.state.landed = mode, False
 
     def request(self, command: str) -> tuple[bool, str]:
         self.requests.append(command)
@@ -158,21 +169,25 @@ def test_no_traffic_before_a_gcs_and_service_is_cheap(h):
     assert h.gcs.poll(0.05) == []
 
 
-def test_heartbeat_is_an_autopilot_with_the_armed_flag(h):
+def test_heartbeat_is_a_px4_autopilot_with_the_armed_flag_and_its_mode(h):
     hb = h.hello()
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
-    assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+    assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert hb.system_status == mavlink.MAV_STATE_STANDBY
-    h.loop.armed = True
+    h.loop.fly(Mode.MISSION)
     hb = h.wait("HEARTBEAT", timeout=1.6)
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert hb.system_status == mavlink.MAV_STATE_ACTIVE
+    assert mavutil.mode_string_v10(hb) == "MISSION"  # pymavlink names it as it names PX4's
+    h.loop.fly(Mode.FAILSAFE)
+    hb = h.wait("HEARTBEAT", timeout=1.6)
+    assert hb.system_status == mavlink.MAV_STATE_CRITICAL and mavutil.mode_string_v10(hb) == "LAND"
 
 
 def test_telemetry_is_the_ned_view_of_the_paper_frame_state(h):
-    h.loop.armed = True
+    h.loop.fly()
     h.hello()
     msgs = h.pump(0.6)
     att = by_type(msgs, "ATTITUDE")[-1]
@@ -224,11 +239,13 @@ def test_disarmed_servo_outputs_and_landed_states(h):
     servo = by_type(msgs, "SERVO_OUTPUT_RAW")[-1]
     assert (servo.servo1_raw, servo.servo4_raw, servo.servo5_raw) == (1000, 1000, 0)
     assert by_type(msgs, "EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
-    assert landed_state(True, 0.0, 0.5) == mavlink.MAV_LANDED_STATE_TAKEOFF
-    assert landed_state(True, 0.5, -0.5) == mavlink.MAV_LANDED_STATE_LANDING
-    assert landed_state(True, 0.0, 0.0) == mavlink.MAV_LANDED_STATE_ON_GROUND
-    assert landed_state(True, 2.0, -0.5) == mavlink.MAV_LANDED_STATE_IN_AIR
-    assert landed_state(False, 2.0, 0.0) == mavlink.MAV_LANDED_STATE_IN_AIR
+    assert landed_state(True, False, Mode.TAKEOFF) == mavlink.MAV_LANDED_STATE_TAKEOFF
+    assert landed_state(True, False, Mode.LAND) == mavlink.MAV_LANDED_STATE_LANDING
+    assert landed_state(True, False, Mode.FAILSAFE) == mavlink.MAV_LANDED_STATE_LANDING
+    assert landed_state(True, True, Mode.LAND) == mavlink.MAV_LANDED_STATE_ON_GROUND  # the detector says landed
+    assert landed_state(True, True, Mode.GROUND) == mavlink.MAV_LANDED_STATE_ON_GROUND
+    assert landed_state(True, False, Mode.HOLD) == mavlink.MAV_LANDED_STATE_IN_AIR
+    assert landed_state(False, False, Mode.DISARMED) == mavlink.MAV_LANDED_STATE_ON_GROUND
     assert (pwm_us(0.0), pwm_us(0.25), pwm_us(1.5), pwm_us(float("nan"))) == (1000, 1250, 2000, 1000)
 
 
@@ -409,7 +426,7 @@ def test_param_set_int_sixteen_chars_and_armed(h):
     h.param_set("NDO_NN_EN", 0.0, mavlink.MAV_PARAM_TYPE_INT32)
     m = h.wait("PARAM_VALUE")
     assert (m.param_value, m.param_type) == (0.0, mavlink.MAV_PARAM_TYPE_INT32) and h.params["NDO_NN_EN"] == 0
-    h.loop.armed = True
+    h.loop.fly()
     h.param_set("NN_HIDDEN", 30.0, mavlink.MAV_PARAM_TYPE_INT32)  # needs a reboot: refused while armed
     assert h.wait("PARAM_VALUE").param_value == 20.0
     assert "armed" in h.wait("STATUSTEXT").text

@@ -14,11 +14,11 @@ import pytest
 from flightctl.control.quad import QuadController
 from flightctl.control.types import Measurement
 from flightctl.guards import SampleGuard, hover_commands, safe_commands
-from flightctl.link import mavlink
+from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop import FlightLoop, LoopOptions
 from flightctl.messages import StateSample
 from flightctl.missions import Truncated
-from flightctl.modes import Facts, Mode, ModeMachine, arming_refusal, level_and_still, parameter_problems
+from flightctl.modes import Facts, Mode, ModeMachine, arming_refusal, level_and_still, parameter_problems, px4_mode
 from flightctl.param_decls import default_params
 from flightctl.rotations import euler_to_quat
 from flightctl.trajectory import Hover, PaperTrajectory
@@ -36,13 +36,15 @@ PERIOD_US = 4000
 class FakeVehicle:
     """A lockstep vehicle in process: ``poll`` hands the loop the current sample's messages once;
     a HIL_ACTUATOR_CONTROLS for it steps the simulation to the next one.  ``corrupt(k, msgs)``
-    may change sample k's messages (the truth is unchanged)."""
+    may change sample k's messages (the truth is unchanged).  After ``n_samples`` samples the
+    vehicle closes the link (the flight then ends "link_closed", wherever the mode machine is)."""
 
     def __init__(self, initial_state, corrupt=None, n_samples=200):
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
         self.sim = Simulation(default_sim_params().as_dict(), initial_state)
         self.corrupt, self.n_samples = corrupt, n_samples
         self.k, self.commands, self.dropped = 0, [], {}
+        self.closed = False
         self._out = self._sample()
 
     def _sample(self):
@@ -50,6 +52,8 @@ class FakeVehicle:
         return self.corrupt(self.k, msgs) if self.corrupt else msgs
 
     def poll(self, timeout=0.0, spin=0.0):
+        if self.closed and not self._out:
+            raise LinkClosedError(f"the fake vehicle's {self.n_samples} samples are flown")
         out, self._out = self._out, []
         return [(m, time.monotonic_ns()) for m in out]
 
@@ -63,7 +67,10 @@ class FakeVehicle:
         for m in msgs:
             if m.get_type() == "HIL_ACTUATOR_CONTROLS":
                 self.commands.append((m.time_usec, list(m.controls[:4]), m.mode))
-                if m.time_usec == self.k * PERIOD_US and self.k < self.n_samples:
+                if m.time_usec == self.k * PERIOD_US and not self.closed:
+                    if self.k + 1 == self.n_samples:
+                        self.closed = True
+                        continue
                     controls = list(m.controls[:4]) if m.mode & 128 else [0.0] * 4
                     for _ in range(4):
                         self.sim.step(controls)
@@ -88,6 +95,9 @@ class FakeGcs:
     def heartbeat_age(self, now):
         return None
 
+    def farewell(self, loop):
+        pass
+
     def counters(self):
         return {}
 
@@ -100,8 +110,8 @@ def paper_params(**overrides):
 
 
 def fly(corrupt=None, steps=100, params=None, mission=None, initial=None, hook=None, samples=None):
-    """``steps`` control steps of ``mission`` (the paper's by default), then the flight ends; the
-    vehicle has ``samples`` samples (default: as many)."""
+    """``steps`` control steps of ``mission`` (the paper's by default, cut to them: it then lands);
+    the vehicle has ``samples`` samples (default: as many) and then closes the link."""
     mission = Truncated(mission or PaperTrajectory(), steps / RATE_HZ)
     vehicle = FakeVehicle(initial or trim_on_reference(PaperTrajectory().sample(0.0)), corrupt, samples or steps)
     gcs = FakeGcs()
@@ -218,7 +228,7 @@ def test_non_finite_controller_state_resets_to_the_pid_baseline_with_an_alarm():
     assert summary["numeric_resets"] == 1
     assert poisoned["weights_finite"]
     assert poisoned["after"] == pytest.approx(poisoned["baseline"], abs=1e-12)
-    alarms = [text for sev, text in gcs.texts if sev == mavlink.MAV_SEVERITY_CRITICAL]
+    alarms = [text for sev, text in gcs.texts if sev == mavlink.MAV_SEVERITY_CRITICAL and "controller" in text]
     assert alarms == ["controller state not finite: adaptive parts reset, PID fallback"]
     assert any(e["text"] == alarms[0] for e in summary["events"])
     assert all(math.isfinite(u) and 0.0 <= u <= 1.0 for _, controls, _ in vehicle.commands for u in controls)
@@ -239,20 +249,24 @@ def test_adaptation_is_frozen_when_asked_landed_and_runs_otherwise():
     assert free.inner.weight_norm() > 0.0 and any(v != 0.0 for v in free.inner.eta)
 
 
-def test_the_loop_freezes_adaptation_on_the_ground():
-    """A ground start: the controller runs from the first sample, but nothing adapts before the
-    vehicle leaves the ground."""
+def test_the_loop_freezes_adaptation_while_the_land_detector_says_maybe_landed():
+    """A ground start: the controller runs from the first sample, but no step taken while the
+    land detector says maybe landed (or while the motors idle) adapts anything (PX4 freezes its
+    rate integrators on the same condition); from the take-off on it learns.  The land detector,
+    not a height, decides."""
     from sim_bridge.physics.plant import trim_state
-    on_ground, in_air = [], []
+    steps = []  # (frozen this step, |W| before it)
 
     def hook(loop, s):
-        if loop.controller is not None and loop.stats.steps > 0:  # the state the previous steps left
-            (on_ground if s.measurement.position[2] <= 0.04 else in_air).append(loop.controller.inner.weight_norm())
+        if loop.controller is not None:
+            steps.append((loop.land.state.maybe_landed or not loop.modes.flying, loop.controller.inner.weight_norm()))
     loop, vehicle, _, summary = fly(steps=1000, mission=Hover((0.0, 0.0, 1.0), 60.0),
                                     initial=trim_state((0.0, 0.0, 0.0), (0, 0, 0), (0, 0, 0)), hook=hook)
-    assert len(on_ground) > 100 and max(on_ground) == 0.0
-    assert in_air and max(in_air) > 0.0  # once airborne it learns
-    assert [new for _, new, _ in loop.modes.history] == [Mode.GROUND, Mode.TAKEOFF, Mode.DISARMED]
+    frozen_after = [after for (frozen, before), (_, after) in zip(steps, steps[1:]) if frozen]
+    assert len(frozen_after) >= 249 and max(frozen_after) == 0.0  # at least the 1 s spool-up (COM_SPOOLUP_TIME)
+    assert steps[0][0] and not steps[-1][0] and max(w for _, w in steps) > 0.0  # once it takes off it learns
+    assert [new for _, new, _ in loop.modes.history] == [Mode.GROUND, Mode.TAKEOFF]
+    assert summary["end"] == "link_closed"
 
 
 # --- arming checks ----------------------------------------------------------------------------------
@@ -266,11 +280,11 @@ def test_arming_refusals_and_the_disarm_in_flight_rule():
     assert level_and_still(level, params) == ""
     assert "not level" in level_and_still(tilted, params)
     assert "body rate" in level_and_still(spinning, params) and "speed" in level_and_still(sliding, params)
-    ok = dict(has_state=True, state_age_s=0.01, on_ground=True)
+    ok = dict(has_state=True, state_age_s=0.01, landed=True)
     assert arming_refusal(Facts(**ok)) == ""
     assert arming_refusal(Facts()) == "no fresh vehicle state"
     assert arming_refusal(Facts(**{**ok, "state_age_s": 5.0})) == "no fresh vehicle state"
-    assert arming_refusal(Facts(**{**ok, "on_ground": False})) == "refusing to arm in the air"
+    assert "not landed" in arming_refusal(Facts(**{**ok, "landed": False}))
     assert "not level" in arming_refusal(Facts(**ok, not_level_or_still=level_and_still(tilted, params)))
     weak = {**params, "MOT_T_MAX": 1.5}
     assert any("thrust-to-weight" in p for p in parameter_problems(weak, 250.0))
@@ -284,8 +298,13 @@ def test_arming_refusals_and_the_disarm_in_flight_rule():
     assert machine.request("arm", Facts(**ok, not_level_or_still="not level"))[0] is False
     assert machine.mode is Mode.DISARMED and changes == []
     assert machine.request("arm", Facts(**ok)) == (True, "armed") and machine.mode is Mode.GROUND
-    assert machine.request("takeoff", Facts(**ok))[0] and machine.mode is Mode.TAKEOFF
-    flying = Facts(has_state=True, state_age_s=0.01, on_ground=False)
+    assert machine.request("takeoff", Facts(**ok)) == (True, "taking off after the spool-up")
+    spool = {"COM_SPOOLUP_TIME": 1.0, "COM_DISARM_PRFLT": 10.0, "COM_DISARM_LAND": 2.0}
+    machine.on_step(False, False, False, False, 0.0, 0.99, spool)
+    assert machine.mode is Mode.GROUND and machine.takeoff_pending  # the motors idle for the spool-up
+    machine.on_step(False, False, False, False, 0.0, 1.0, spool)
+    assert machine.mode is Mode.TAKEOFF
+    flying = Facts(has_state=True, state_age_s=0.01, landed=False)
     accepted, why = machine.request("disarm", flying)
     assert not accepted and "21196" in why and machine.mode is Mode.TAKEOFF
     assert machine.request("force_disarm", flying)[0] and machine.mode is Mode.DISARMED
@@ -293,11 +312,10 @@ def test_arming_refusals_and_the_disarm_in_flight_rule():
 
 @pytest.mark.e2e
 def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in_flight(tmp_path):
-    """A ground start without auto-arm: a parameter set that cannot hover is refused (COMMAND_ACK
-    DENIED and a STATUSTEXT saying why); fixed, the vehicle arms and takes off; a plain disarm in
+    """A ground start without auto-arm: a PARAM_SET that would leave a set that cannot hover is
+    refused (the old value echoed, a STATUSTEXT saying why: the preflight check at the parameter,
+    not at arming); the vehicle arms (AUTO.READY), takes off after the spool-up; a plain disarm in
     flight is refused, a forced one (param2 21196) is not."""
-    import os
-    import signal
     from test_failsafe import PAPER, SIM_PAPER, Gcs, free_port, process
     gcs_port = free_port()
     with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--no-auto-arm", "--quiet",
@@ -329,22 +347,19 @@ def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in
         arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
         wait("ATTITUDE")  # the vehicle was found (disarmed on the ground)
         link.mav.param_set_send(1, 1, b"MOT_T_MAX", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)
-        wait("PARAM_VALUE", lambda m: m.param_id == "MOT_T_MAX" and m.param_value == 1.0)
-        assert command(arm, 1) == mavlink.MAV_RESULT_DENIED
+        wait("PARAM_VALUE", lambda m: m.param_id == "MOT_T_MAX" and m.param_value == 4.0)  # kept
         wait("STATUSTEXT", lambda m: "VEH_MASS" in m.text)  # chunked: the end of the reason
-        assert "arming refused: parameters: thrust-to-weight 0.70 < 1.2" in "".join(gcs.texts[-2:])
-        link.mav.param_set_send(1, 1, b"MOT_T_MAX", 4.0, mavlink.MAV_PARAM_TYPE_REAL32)
-        wait("PARAM_VALUE", lambda m: m.param_id == "MOT_T_MAX" and m.param_value == 4.0)
+        assert "MOT_T_MAX 1 refused: thrust-to-weight 0.70 < 1.2" in "".join(gcs.texts[-2:])
         assert command(arm, 1) == mavlink.MAV_RESULT_ACCEPTED
-        wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == Mode.GROUND.code)
+        wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == px4_mode(Mode.GROUND))
         assert command(mavlink.MAV_CMD_NAV_TAKEOFF) == mavlink.MAV_RESULT_ACCEPTED
         wait("LOCAL_POSITION_NED", lambda m: m.z < -0.2, timeout=60)  # climbing (NED z is down)
         assert command(arm, 0) == mavlink.MAV_RESULT_DENIED
         wait("STATUSTEXT", lambda m: "21196" in m.text)
         assert command(arm, 0, 21196) == mavlink.MAV_RESULT_ACCEPTED
-        wait("HEARTBEAT", lambda m: not m.base_mode & 128)
-        os.kill(fc.pid, signal.SIGTERM)
-        assert fc.wait(20) == 128 + signal.SIGTERM, fc.stderr_text()
+        wait("HEARTBEAT", lambda m: not m.base_mode & 128)  # the last word: disarmed
+        assert fc.wait(20) == 0, fc.stderr_text()  # a flight ended by a disarm on command
+        assert "flight ended: disarmed" in fc.stderr_text()
         link.close()
 
 
@@ -375,7 +390,7 @@ def test_a_resent_lockstep_sample_is_answered_again_not_recomputed():
     loop = FlightLoop(MavlinkVehicle(vehicle, lockstep=True), paper_params(), Truncated(PaperTrajectory(), 60 / RATE_HZ),
                       LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True), gcs=FakeGcs())
     summary = loop.run()
-    assert summary["resent_answers"] == 1 and summary["steps"] == 60 and summary["end"] == "completed"
+    assert summary["resent_answers"] == 1 and summary["steps"] == 60 and summary["end"] == "link_closed"
     answers_30 = [c for c in vehicle.commands if c[0] == 30 * PERIOD_US]
     assert len(answers_30) == 1 and answers_30[0][1] == list(vehicle.lost[-1].controls[:4])
 
@@ -397,7 +412,7 @@ def test_hold_stops_the_mission_where_it_is_and_resume_continues_it_from_there()
     held = {refs[k].position for k in range(101, 200)}
     assert len(held) == 1  # one point, at rest
     assert refs[250].position == pytest.approx(paper.sample(150 / RATE_HZ).position)  # 100 steps held
-    assert [new for _, new, _ in loop.modes.history] == [Mode.MISSION, Mode.HOLD, Mode.MISSION, Mode.DISARMED]
-    assert summary["steps"] == 400 and summary["end"] == "completed"
+    assert [new for _, new, _ in loop.modes.history] == [Mode.MISSION, Mode.HOLD, Mode.MISSION, Mode.LAND]
+    assert summary["scored_steps"] == 300 and summary["steps"] == 450  # the hold and the landing are not scored
     assert any("mission -> hold" in text for _, text in gcs.texts)
     assert summary["rmse_position"] < 0.1

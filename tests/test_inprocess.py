@@ -95,20 +95,22 @@ def test_in_process_and_mavlink_lockstep_flights_are_the_same_flight(tmp_path, k
 
 
 class _Freeze:
-    """Step observer: (height, weight norm of the inner NN) per step."""
+    """Step observer: (mode flown, weight norm of the inner NN after the step) per step."""
 
     def __init__(self):
         self.rows = []
 
     def write_step(self, t, sample, out, controller, commands, latency_us, mode):
-        self.rows.append((t, sample.measurement.position[2], controller.status().inner.weight_norm))
+        self.rows.append((str(mode), controller.status().inner.weight_norm))
 
 
 def _assert_frozen_until_takeoff(rows):
-    on_ground = [w for _, z, w in rows if z <= 0.04]
-    flying = [w for _, z, w in rows if z > 0.5]
-    assert len(on_ground) > 10 and len(flying) > 100
-    assert all(w == 0.0 for w in on_ground[:-1])  # the step that lifts off may adapt
+    """Nothing adapts while the motors idle on the ground (the 1 s spool-up, COM_SPOOLUP_TIME,
+    250 steps at 250 Hz); from the take-off on, it learns."""
+    on_ground = [w for mode, w in rows if mode == "ground"]
+    flying = [w for mode, w in rows if mode == "mission"]
+    assert len(on_ground) == 250 and len(flying) > 100
+    assert max(on_ground) == 0.0
     assert max(flying) > 0.0
 
 
@@ -129,5 +131,5 @@ def test_a_ground_start_freezes_adaptation_until_takeoff_over_mavlink(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode in (0, 5), proc.stderr
     with open(log / "controller.csv", newline="") as f:
-        rows = [(float(r["t"]), float(r["z"]), float(r["w_norm"])) for r in csv.DictReader(f)]
+        rows = [(r["mode"], float(r["w_norm"])) for r in csv.DictReader(f)]
     _assert_frozen_until_takeoff(rows)

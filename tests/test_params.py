@@ -190,9 +190,11 @@ def test_format_is_detected(tmp_path, text, fmt):
     assert ps.as_dict() == ps.defaults()  # load_file parses without applying
 
 
-def test_empty_and_comment_only_files_change_nothing(tmp_path, ps):
-    assert ps.load(write(tmp_path, "")) == {}
-    assert ps.load(write(tmp_path, "# only\n\n   # comments\n")) == {}
+def test_empty_and_comment_only_files_are_errors_that_change_nothing(tmp_path, ps):
+    """A file with no parameter is a mistake (the wrong file, a truncated download), not a no-op."""
+    for text in ("", "# only\n\n   # comments\n", "\ufeff"):
+        with pytest.raises(ParamFileError, match=r"p\.params:1: no parameters in the file"):
+            ps.load(write(tmp_path, text))
     assert ps.version == 0
 
 
