@@ -1,0 +1,651 @@
+"""The estimator (flightctl/estimation): its parameters, its pieces, and the filter on synthetic
+raw sensors (tests/synthetic_sensors.py) with known truth.
+
+Bounds are stated where they are asserted and pinned near what the filter reaches (each is a
+measured figure with a margin of about 1.5 to 3, so a regression shows): see the README section
+"Estimation" for the figures themselves.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from flightctl.constants import GRAVITY_MPS2
+from flightctl.estimation import (EST_DECLARATIONS, BaroSample, Estimator, GpsFix, ImuSample, MagSample,
+                                  estimator_params)
+from flightctl.estimation.buffers import ImuDownSampler, OutputPredictor
+from flightctl.estimation.ekf import ErrorStateEkf, quat_exp, quat_mul, rotation_error
+from flightctl.estimation.params import EstimatorConfig
+from flightctl.frames import quat_ned_to_nwu, quat_nwu_to_ned, rates_frd_to_flu, vec_ned_to_nwu
+from flightctl.params import NAME_MAX, ParamSet
+from flightctl.rotations import euler_to_quat, quat_to_matrix
+from tests.synthetic_sensors import (FIELD, Flight, GpsSpec, ImuSpec, LinearAcceleration, Scenario, Static,
+                                     Turntable, feed, fly, gauss_markov_floor, generate, heading_between,
+                                     tilt_between)
+
+DEG = math.pi / 180.0
+QUIET_IMU = ImuSpec(gyro_turn_on=0.0, accel_turn_on=0.0)
+GOOD_GPS = GpsSpec(pos_sd=0.0, pos_tau=1.0, vert_sd=0.0, white_sd=0.3, vel_sd=0.05)
+
+
+def params(**values) -> ParamSet:
+    """The estimator's declarations alone, at their defaults, with the synthetic field's
+    declination and ``values``."""
+    ps = estimator_params()
+    ps.set("EKF2_MAG_DECL", FIELD[2])
+    ps.update(values)
+    return ps
+
+
+@functools.lru_cache(maxsize=None)
+def samples_of(sc: Scenario):
+    return generate(sc)
+
+
+def run(sc: Scenario, landed_until=None, **values):
+    est = Estimator(params(**values))
+    return est, fly(est, sc, samples_of(sc), landed_until)
+
+
+def feed_between(est, samples, t0: float, t1: float, landed=True):
+    """Feed the instants in [t0, t1) s (integer microseconds: no instant twice or never)."""
+    a, b = int(round(t0 * 1e6)), int(round(t1 * 1e6))
+    for s in samples:
+        if a <= s.time_usec - 1000 < b:
+            feed(est, s, landed)
+
+
+# ---- parameters --------------------------------------------------------------------------------
+
+PX4_DEFAULTS = {  # PX4 v1.15.2 src/modules/ekf2/module.yaml
+    "EKF2_GYR_NOISE": 0.015, "EKF2_ACC_NOISE": 0.35, "EKF2_GYR_B_NOISE": 0.001, "EKF2_ACC_B_NOISE": 0.003,
+    "EKF2_GPS_DELAY": 110.0, "EKF2_GPS_P_NOISE": 0.5, "EKF2_GPS_V_NOISE": 0.3, "EKF2_BARO_NOISE": 3.5,
+    "EKF2_HEAD_NOISE": 0.3, "EKF2_GPS_P_GATE": 5.0, "EKF2_GPS_V_GATE": 5.0, "EKF2_BARO_GATE": 5.0,
+    "EKF2_HDG_GATE": 2.6, "EKF2_TAU_VEL": 0.25, "EKF2_TAU_POS": 0.25, "EKF2_REQ_EPH": 3.0, "EKF2_REQ_EPV": 5.0,
+    "EKF2_REQ_SACC": 0.5, "EKF2_REQ_NSATS": 6, "EKF2_REQ_PDOP": 2.5, "EKF2_REQ_HDRIFT": 0.1,
+    "EKF2_REQ_VDRIFT": 0.2, "EKF2_GPS_CHECK": 245, "EKF2_PREDICT_US": 10000, "EKF2_DELAY_MAX": 200.0,
+    "EKF2_REQ_GPS_H": 10.0, "EKF2_GPS_CTRL": 7, "EKF2_BARO_CTRL": 1, "EKF2_NOAID_NOISE": 10.0,
+    "EKF2_GBIAS_INIT": 0.1, "EKF2_ABIAS_INIT": 0.2, "EKF2_ANGERR_INIT": 0.1, "EKF2_GYR_B_LIM": 0.15,
+    "EKF2_ABL_LIM": 0.4, "EKF2_NOAID_TOUT": 5000000, "EKF2_BARO_DELAY": 0.0, "EKF2_MAG_DELAY": 0.0,
+}
+
+
+@pytest.mark.unit
+def test_declarations_use_px4_names_and_defaults():
+    ps = estimator_params()
+    assert all(len(p.name) <= NAME_MAX for p in EST_DECLARATIONS)
+    assert {p.group for p in EST_DECLARATIONS} == {"EKF2", "EST"}
+    for name, value in PX4_DEFAULTS.items():
+        assert ps[name] == value, name
+    # the stated departures
+    assert ps["EKF2_HGT_REF"] == 0 and ps.decl("EKF2_HGT_REF").max == 1
+    assert ps["EKF2_MAG_DECL"] == pytest.approx(3.2, abs=1e-3)
+    assert ps["EST_SOURCE"] == 0 and (ps.decl("EST_SOURCE").min, ps.decl("EST_SOURCE").max) == (0, 2)
+    assert ps.decl("EKF2_GPS_DELAY").reboot_required
+
+
+@pytest.mark.unit
+def test_config_from_a_mapping_is_checked_and_derived():
+    cfg = EstimatorConfig.from_params({"EKF2_GPS_DELAY": 250.0, "NDO_K1_Z": 3.0})  # other groups ignored
+    assert cfg.gps_delay_us == 250_000 and cfg.horizon_us == 250_000  # the horizon covers the largest delay
+    assert cfg.align_us == 1_000_000
+    with pytest.raises(ValueError, match="unknown estimator parameter"):
+        EstimatorConfig.from_params({"EKF2_GPS_DELAYS": 1.0})
+    with pytest.raises(ValueError):
+        EstimatorConfig.from_params({"EKF2_GPS_DELAY": 400.0})  # outside PX4's range
+
+
+# ---- pieces --------------------------------------------------------------------------------------
+
+def _numeric_heading(q_est, m_body):
+    R = quat_to_matrix(q_est)
+    mn = sum(R[0][i] * m_body[i] for i in range(3))
+    me = sum(R[1][i] * m_body[i] for i in range(3))
+    return math.atan2(me, mn)
+
+
+@pytest.mark.unit
+def test_magnetometer_heading_row_is_the_jacobian():
+    """The observed yaw error d - heading(R_est m) against the earth-frame attitude error: the
+    analytic row (with its tan(inclination) tilt terms) equals finite differences."""
+    est = Estimator(params())
+    B = (0.2, 0.05, -0.5)
+    q_true = euler_to_quat(0.05, -0.08, 0.7)
+    m_body = tuple(sum(quat_to_matrix(q_true)[j][i] * B[j] for j in range(3)) for i in range(3))
+    est.ekf.set_attitude(q_true)
+    (hn, he, hd), heading = est._mag_heading_row(m_body)
+    h = 1e-6
+    for axis, analytic in enumerate((hn, he, hd)):
+        dtheta = [0.0, 0.0, 0.0]
+        dtheta[axis] = h
+        # q_true = exp(dtheta) q_est  ->  q_est = exp(-dtheta) q_true
+        q_est = quat_mul(quat_exp(*(-x for x in dtheta)), q_true)
+        observed = -(_numeric_heading(q_est, m_body) - heading) / h  # d - heading, d fixed
+        assert observed == pytest.approx(analytic, rel=1e-4, abs=1e-6)
+
+
+@pytest.mark.unit
+def test_fusion_is_the_kalman_update():
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((16, 16))
+    P0 = A @ A.T * 0.01 + np.eye(16) * 0.01
+    for start, n in ((3, 3), (6, 2), (8, 1), (2, 1)):
+        ekf = ErrorStateEkf()
+        ekf.P = P0.copy()
+        innov, var = list(rng.standard_normal(n) * 0.1), list(rng.uniform(0.05, 0.2, n))
+        H = np.zeros((n, 16))
+        H[np.arange(n), start + np.arange(n)] = 1.0
+        S = H @ P0 @ H.T + np.diag(var)
+        K = P0 @ H.T @ np.linalg.inv(S)
+        assert ekf.fuse_direct(start, n, innov, var)
+        np.testing.assert_allclose(ekf.P, P0 - K @ H @ P0, atol=1e-14)
+        dx = K @ np.array(innov)
+        np.testing.assert_allclose(ekf.v + ekf.p, np.concatenate([dx[3:6], dx[6:9]]), atol=1e-14)
+    ekf = ErrorStateEkf()
+    ekf.P = P0.copy()
+    assert ekf.fuse_scalar(((8, -1.0), (15, 1.0)), 0.3, 0.1)
+    H = np.zeros((1, 16))
+    H[0, 8], H[0, 15] = -1.0, 1.0
+    K = P0 @ H.T / (H @ P0 @ H.T + 0.1)
+    np.testing.assert_allclose(ekf.P, P0 - K @ H @ P0, atol=1e-14)
+    assert ekf.hb == pytest.approx(float(K[15, 0] * 0.3), abs=1e-15)
+    ekf.P[8, 8] = -1.0  # not positive: refused, nothing changed
+    before = ekf.P.copy()
+    assert not ekf.fuse_direct(8, 1, [1.0], [-0.5])
+    np.testing.assert_array_equal(ekf.P, before)
+
+
+@pytest.mark.unit
+def test_down_sampler_integrates_a_constant_rotation_exactly():
+    w, dt = (0.3, -0.2, 1.1), 0.004
+    ds = ImuDownSampler(3)
+    entry = None
+    for k in range(3):
+        entry = ds.add(k, *(c * dt for c in w), 0.0, 0.0, 0.0, dt)
+    assert entry is not None and entry.dt == pytest.approx(0.012)
+    np.testing.assert_allclose(entry.dang, [c * 0.012 for c in w], rtol=1e-12)  # one axis: no coning
+    # a delta velocity fixed in the start frame while the body turns: rotated back at mid-samples
+    ds = ImuDownSampler(2)
+    ds.add(0, 0.0, 0.0, 0.01, 1.0, 0.0, 0.0, dt)
+    entry = ds.add(1, 0.0, 0.0, 0.01, 1.0, 0.0, 0.0, dt)
+    assert entry.dvel[1] == pytest.approx(0.005 + 0.015, rel=1e-12)  # (I + [phi]x) with phi 0.005 and 0.015
+
+
+@pytest.mark.unit
+def test_output_history_shift_equals_px4s_per_entry_correction():
+    """Applying the corrections by a running sum gives what PX4's loop over every entry gives."""
+    op = OutputPredictor(5, 0.25, 0.25)
+    op.reset(0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), [0, 1, 2, 3, 4])
+    reference = [list(h[2]) + list(h[3]) for h in op._hist]
+    rng = np.random.default_rng(1)
+    for k in range(5, 40):
+        op.update(k, 0.0, 0.0, 0.0, 0.01, -0.02, -GRAVITY_MPS2 * 0.004 + 0.003, 0.004)
+        op.push()
+        reference.append(list(op.v) + list(op.p))
+        reference = reference[-5:]
+        v_ekf, p_ekf = tuple(rng.standard_normal(3) * 0.1), tuple(rng.standard_normal(3) * 0.1)
+        v_before, p_before = list(op.v), list(op.p)
+        op.correct((1.0, 0.0, 0.0, 0.0), v_ekf, p_ekf, k - 4, 0.012, (0.0,) * 3, (0.0,) * 3)
+        dv = [op.v[i] - v_before[i] for i in range(3)]
+        dp = [op.p[i] - p_before[i] for i in range(3)]
+        reference = [[r[i] + dv[i] for i in range(3)] + [r[3 + i] + dp[i] for i in range(3)] for r in reference]
+        stored = [[h[2][i] + op._cv[i] for i in range(3)] + [h[3][i] + op._cp[i] for i in range(3)] for h in op._hist]
+        np.testing.assert_allclose(stored, reference, atol=1e-12)
+
+
+# ---- alignment -------------------------------------------------------------------------------------
+
+TILTED = (5.0 * DEG, -3.0 * DEG, 120.0 * DEG)
+
+
+@pytest.mark.physics
+@pytest.mark.parametrize("declination_set", [True, False])
+def test_alignment_at_rest_tilt_and_heading(declination_set):
+    """Static, tilted (roll 5, pitch -3, yaw 120 deg), Gazebo IMU noise, no turn-on biases, a field
+    with 12.8 deg declination and -64.5 deg inclination: aligned after EST_ALIGN_T (1 s) of rest,
+    tilt within 0.1 deg and heading within 0.5 deg; with EKF2_MAG_DECL left at 0 the heading is off
+    by the declination (so it is the declination that is handled, not a coincidence)."""
+    sc = Scenario(Static(euler=TILTED), 5.0, imu=QUIET_IMU, gps=None, seed=3)
+    est = Estimator(params(**({} if declination_set else {"EKF2_MAG_DECL": 0.0})))
+    first = None
+    for s in samples_of(sc):
+        feed(est, s)
+        if est.aligned and first is None:
+            first = (s.time_usec - 1000) * 1e-6
+    assert first is not None and 1.0 <= first <= 1.5  # the rest detector's filters settle within 0.5 s
+    q = quat_nwu_to_ned(est.output().measurement.quaternion)
+    q_true = euler_to_quat(*TILTED)
+    assert tilt_between(q, q_true) < 0.1 * DEG
+    heading = heading_between(q, q_true)
+    if declination_set:
+        assert abs(heading) < 0.5 * DEG
+    else:
+        assert heading == pytest.approx(-FIELD[2] * DEG, abs=0.5 * DEG)
+
+
+@pytest.mark.physics
+def test_not_aligned_while_moving():
+    """Rotating at 0.5 rad/s from the start, or accelerating at 1 m/s^2 (a constant acceleration the
+    IMU alone would not see: the GPS speed does): never aligned; once still, aligned."""
+    spin = Scenario(Turntable(rate=(0.0, 0.0, 0.5), start=0.0, ramp=0.5), 8.0, imu=QUIET_IMU, gps=GOOD_GPS)
+    est = Estimator(params())
+    feed_between(est, samples_of(spin), 0.0, 8.0)
+    assert not est.aligned and est.output().measurement is None and not est.output().flags.aligned
+    sled = Scenario(LinearAcceleration(accel=(1.0, 0.0, 0.0), start=0.0, ramp=0.2), 8.0, imu=QUIET_IMU,
+                    gps=GOOD_GPS)
+    est = Estimator(params())
+    feed_between(est, samples_of(sled), 0.0, 8.0)
+    assert not est.aligned
+    still = Scenario(Turntable(rate=(0.0, 0.0, 0.5), start=3.0, ramp=0.5), 3.0, imu=QUIET_IMU, gps=None)
+    est = Estimator(params())
+    for s in samples_of(still):  # still for 3 s, then spinning
+        feed(est, s)
+    assert est.aligned
+
+
+# ---- biases and motion -----------------------------------------------------------------------------
+
+BIASED = ImuSpec(gyro_bias=(0.02, -0.015, 0.01), accel_bias=(0.1, -0.08, 0.3))
+
+
+@pytest.mark.physics
+def test_static_vehicle_biases_converge():
+    """Static and landed, Gazebo IMU noise and random walks, turn-on gyro bias (0.02, -0.015, 0.01)
+    rad/s and accelerometer bias (0.1, -0.08, 0.3) m/s^2, GPS and baro and mag.  Stated bounds:
+    gyro bias within 5e-4 rad/s on every axis 5 s after alignment (zero-rate update and the
+    aligned mean); vertical accelerometer bias within 0.03 m/s^2 30 s after alignment.  The
+    horizontal accelerometer bias is not observable at rest at constant heading: it reads as a
+    tilt of b/g, so the estimated tilt plus bias reproduces the specific force (within 0.01 m/s^2)
+    while each alone need not converge."""
+    sc = Scenario(Static(), 40.0, imu=BIASED, gps=GOOD_GPS, seed=4)
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    samples = samples_of(sc)
+    t_align = None
+    for s in samples:
+        t = (s.time_usec - 1000) * 1e-6
+        feed(est, s)
+        if est.aligned and t_align is None:
+            t_align = t
+        if t_align is not None and abs(t - (t_align + 5.0)) < 0.002:
+            e = est.output()
+            gb = rates_frd_to_flu(e.gyro_bias)  # back to FRD (the same sign flips both ways)
+            assert max(abs(gb[i] - s.gyro_bias[i]) for i in range(3)) < 5e-4
+    e = est.output()
+    s = samples[-1]
+    ba = rates_frd_to_flu(e.accel_bias)
+    assert abs(ba[2] - s.accel_bias[2]) < 0.03
+    # tilt + bias explain the horizontal specific force
+    q = quat_nwu_to_ned(e.measurement.quaternion)
+    R = quat_to_matrix(q)
+    f_pred = [sum(R[j][i] * (0.0, 0.0, -GRAVITY_MPS2)[j] for j in range(3)) + ba[i] for i in range(3)]
+    f_true = [s.accel_bias[0], s.accel_bias[1]]  # at rest the accelerometer reads R^T(-g) + b, level
+    assert abs(f_pred[0] - f_true[0]) < 0.01 and abs(f_pred[1] - f_true[1]) < 0.01
+
+
+@pytest.mark.physics
+def test_constant_rotation_tracks_and_makes_the_accelerometer_bias_observable():
+    """A turntable yawing at 0.5 rad/s for 60 s, biased IMU (see above).  At rest the attitude is off
+    by what the horizontal accelerometer bias makes unobservable (tilt b / g, heading tan(I) b / g:
+    1.2 deg here); the rotation adds no error of its own while it separates bias from tilt, and
+    from 20 s into it the attitude error stays below 0.35 deg; 40 s into it the accelerometer bias
+    is within 0.05 m/s^2 on every axis (it random-walks at 6e-3 m/s^3/sqrt(Hz)) and the tilt within
+    0.2 deg."""
+    sc = Scenario(Turntable(rate=(0.0, 0.0, 0.5), start=15.0, ramp=2.0), 75.0, imu=BIASED, gps=GOOD_GPS, seed=5)
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    error = {}  # t -> attitude error (rad)
+    for s in samples_of(sc):
+        t = (s.time_usec - 1000) * 1e-6
+        feed(est, s, landed=True)
+        if t > 14.0 and est.aligned:
+            q = quat_nwu_to_ned(est.output().measurement.quaternion)
+            error[t] = math.sqrt(sum(c * c for c in rotation_error(s.quaternion, q)))
+        if abs(t - 55.0) < 0.002:
+            e = est.output()
+            ba = rates_frd_to_flu(e.accel_bias)
+            assert max(abs(ba[i] - s.accel_bias[i]) for i in range(3)) < 0.05
+            q = quat_nwu_to_ned(e.measurement.quaternion)
+            assert tilt_between(q, s.quaternion) < 0.2 * DEG
+    before = max(v for t, v in error.items() if t < 15.0)  # the unobservable part at rest: b / g, tan(I) b / g
+    assert before > 1.0 * DEG
+    assert max(v for t, v in error.items() if 15.0 <= t < 35.0) < before + 0.25 * DEG  # the spin-up adds 0.15
+    assert max(v for t, v in error.items() if t >= 35.0) < 0.35 * DEG
+
+
+@pytest.mark.physics
+def test_constant_acceleration():
+    """A sled at 1 m/s^2 north for 8 s (reaching 7.75 m/s), no turn-on biases: during the
+    acceleration velocity within 0.1 m/s, horizontal position within 0.25 m (GPS with 0.3 m white
+    noise, EKF2_GPS_P_NOISE 0.5) and attitude within 0.5 deg (measured maxima: 0.07 m/s, 0.16 m,
+    0.39 deg)."""
+    sc = Scenario(LinearAcceleration(accel=(1.0, 0.0, 0.0), start=15.0, ramp=0.5), 23.0, imu=QUIET_IMU,
+                  gps=GOOD_GPS, seed=6)
+    est, rec = run(sc, landed_until=15.0, EKF2_REQ_GPS_H=2.0)
+    r = rec.window(15.0)
+    assert r.truth_velocity[-1, 0] == pytest.approx(7.75, abs=0.01)  # 1 m/s^2 for 8 s less half the ramp
+    assert np.max(np.abs(r.velocity - r.truth_velocity)) < 0.1
+    assert np.max(r.horizontal_error()) < 0.25
+    assert np.max(r.tilt) < 0.5 * DEG and np.max(np.abs(r.heading)) < 0.5 * DEG
+
+
+# ---- the delayed horizon -----------------------------------------------------------------------------
+
+def _quiet_static(seconds, **gps):
+    return Scenario(Static(), seconds, imu=QUIET_IMU, gps=GpsSpec(pos_sd=0.0, white_sd=0.01, vel_sd=0.01, **gps),
+                    seed=7)
+
+
+@pytest.mark.physics
+def test_gps_is_fused_at_its_time_of_validity():
+    """Every fix is fused when the filter's delayed time reaches its receipt time minus
+    EKF2_GPS_DELAY, within half a filter period (6 ms at 250 Hz): not at arrival and not a
+    period late.  The horizon itself is EKF2_DELAY_MAX (200 ms, 17 periods of 12 ms = 204 ms)."""
+    sc = _quiet_static(20.0, delay=0.11)
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    seen = set()
+    for s in samples_of(sc):
+        feed(est, s)
+        if est.last_gps_fusion is not None and est.last_gps_fusion not in seen:
+            t_valid, t_fused = est.last_gps_fusion
+            seen.add(est.last_gps_fusion)
+            receipt = t_valid + 110_000 + 6000  # the queue subtracted the delay and half a period
+            assert abs(t_fused - (receipt - 110_000)) <= 6000
+            assert est.horizon_us == 204_000
+    assert len(seen) > 100
+
+
+@pytest.mark.physics
+def test_a_position_step_reaches_the_output_when_it_is_fused():
+    """The vehicle at rest, the GPS-reported position steps 1 m east (seen by no other sensor).
+    The step is valid from t_s; its first fix arrives 120 ms later, and it is fused when the
+    delayed horizon (204 ms) reaches t_s: the output starts to move then, with the output
+    predictor carrying the correction to the present, not at the fix's arrival (that would be
+    a filter fusing old data as current) and not a horizon late."""
+    t_s = 19.98  # the fixes valid from t_s on (received from t_s + 0.12 = 20.1 s on) report the step
+    sc = Scenario(Static(), 28.0, imu=QUIET_IMU, gps=GpsSpec(pos_sd=0.0, white_sd=0.0, vel_sd=0.0, delay=0.12),
+                  seed=8, gps_offsets=((t_s + 0.12, math.inf, (0.0, 1.0, 0.0)),))
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0, EKF2_GPS_DELAY=120.0))
+    trace = []
+    for s in samples_of(sc):
+        t = (s.time_usec - 1000) * 1e-6
+        feed(est, s, landed=False)  # no zero-velocity hold pulling against it
+        if t > t_s - 0.5:
+            trace.append((t, -est.output().measurement.position[1]))  # east = -west
+    t = np.array([r[0] for r in trace])
+    east = np.array([r[1] for r in trace])
+    east -= east[(t >= t_s - 0.05) & (t < t_s)].mean()
+    after = t >= t_s - 0.05
+    moved = t[after][np.argmax(np.abs(east[after]) > 2e-3)]
+    assert t_s + 0.198 <= moved <= t_s + 0.216  # the horizon (204 ms) after the step, within a period
+    assert np.all(np.abs(east[(t > t_s - 0.05) & (t < t_s + 0.19)]) < 1e-3)  # not at the fix's arrival (+0.12)
+    assert east[t > t_s + 7.0].mean() > 0.9  # slowly: the GPS velocity says 0 all along
+
+
+@pytest.mark.physics
+def test_a_wrong_gps_delay_costs_accuracy():
+    """A quick move east (1.25 m/s^2 for 2 s, then as hard a brake: 2.5 m/s, 5 m) with GPS fixes
+    120 ms late, Gazebo's IMU with turn-on biases, PX4's default noises: with EKF2_GPS_DELAY =
+    120 ms the RMS horizontal error over the move is 0.029 m; telling the filter 60 ms gives 0.16 m,
+    0 ms (old positions fused as current) 0.30 m and 240 ms 0.26 m."""
+    class Dash(LinearAcceleration):
+        def kinematics(self, t):
+            p1, v1, a1 = LinearAcceleration.kinematics(self, t)
+            p2, v2, a2 = LinearAcceleration.kinematics(self, t - 2.0)  # the brake: the same, 2 s later
+            return tuple(a - b for a, b in zip(p1, p2)), tuple(a - b for a, b in zip(v1, v2)), \
+                tuple(a - b for a, b in zip(a1, a2))
+
+        def attitude(self, t):
+            return (1.0, 0.0, 0.0, 0.0)
+
+    sc = Scenario(Dash(accel=(0.0, 1.25, 0.0), start=16.0, ramp=0.3), 22.0, imu=ImuSpec(),
+                  gps=GpsSpec(pos_sd=0.0, white_sd=0.05, vel_sd=0.05, delay=0.12), seed=9)
+    rms = {}
+    for delay in (0.0, 60.0, 120.0, 240.0):
+        _, rec = run(sc, landed_until=16.0, EKF2_GPS_DELAY=delay, EKF2_REQ_GPS_H=2.0)
+        rms[delay] = float(np.sqrt(np.mean(rec.window(16.0, 21.0).horizontal_error() ** 2)))
+    assert rms[120.0] < 0.045  # measured 0.029 m
+    assert rms[60.0] > 3.0 * rms[120.0]  # 0.16 m
+    assert rms[0.0] > 6.0 * rms[120.0] and rms[240.0] > 6.0 * rms[120.0]  # 0.30 and 0.26 m
+
+
+# ---- GPS: gating, quality, the origin -------------------------------------------------------------
+
+@pytest.mark.physics
+def test_a_50_m_jump_is_rejected_and_a_persistent_offset_reset_as_px4_does():
+    """A 50 m GPS jump lasting 2 s: every fix of it rejected and counted, the estimate undisturbed
+    (within 0.2 m during and after it).  A 50 m offset that stays: rejected until the position has not been fused for
+    2 x 7 s (PX4's shouldResetGpsFusion; the velocity keeps fusing), then the horizontal position is
+    reset to GPS once and follows it."""
+    jump = ((25.0, 27.0, (50.0, 0.0, 0.0)),)
+    sc = Scenario(Static(), 32.0, imu=QUIET_IMU, gps=GOOD_GPS, seed=10, gps_offsets=jump)
+    est, rec = run(sc, EKF2_REQ_GPS_H=2.0)
+    assert est.counters.rejected["gps_pos"] == 20
+    assert est.counters.resets.get("gps_pos", 0) == 0
+    assert np.max(rec.window(25.0).horizontal_error()) < 0.2  # measured 0.11 m (GPS white noise 0.3 m)
+    assert est.counters.rejected["gps_vel"] == 0
+    stays = ((25.0, math.inf, (50.0, 0.0, 0.0)),)
+    sc = Scenario(Static(), 45.0, imu=QUIET_IMU, gps=GOOD_GPS, seed=10, gps_offsets=stays)
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    t_reset = None
+    for s in samples_of(sc):
+        feed(est, s)
+        if t_reset is None and est.counters.resets.get("gps_pos"):
+            t_reset = (s.time_usec - 1000) * 1e-6
+    # the last fused position was valid at 24.9 - 0.116 s; 14 s of filter time later, plus the horizon
+    assert t_reset is not None and 24.9 - 0.116 + 14.0 + 0.204 - 0.012 <= t_reset <= 24.9 - 0.116 + 14.0 + 0.204 + 0.012
+    assert est.counters.resets["gps_pos"] == 1
+    north = quat_ned_to_nwu  # noqa: F841 (frames are exercised through the output)
+    assert est.output().measurement.position[0] == pytest.approx(50.0, abs=0.5)
+
+
+@pytest.mark.physics
+def test_a_bad_fix_is_not_the_origin():
+    """For 15 s the receiver reports 4 satellites and eph 5 m, with its positions 20 m off: no
+    origin, no GPS fusion.  Then good fixes: after EKF2_REQ_GPS_H (here 3 s) of passing checks the
+    origin is the first good fix (within 1 m of the true start, nowhere near the bad ones)."""
+    bad = ((0.0, 15.0, (20.0, 20.0, 0.0)),)
+    sc = Scenario(Static(), 25.0, imu=QUIET_IMU, gps=GOOD_GPS, seed=11, gps_offsets=bad,
+                  gps_overrides=((0.0, 15.0, (("satellites", 4), ("eph", 5.0))),))
+    est = Estimator(params(EKF2_REQ_GPS_H=3.0))
+    samples = samples_of(sc)
+    feed_between(est, samples, 0.0, 15.0)
+    e = est.output()
+    assert e.origin is None and not e.flags.gps_pos and not e.flags.gps_checks_passed
+    assert est.counters.quality == 148 and set(est.gps_check_failures()) >= {"nsats", "hacc"}  # fixes 0.2-14.9 s
+    t_origin = None
+    for s in samples:
+        t = (s.time_usec - 1000) * 1e-6
+        if s.time_usec - 1000 < 15_000_000:
+            continue
+        feed(est, s)
+        if t_origin is None and est.output().origin is not None:
+            t_origin = t
+    from tests.synthetic_sensors import HOME
+    from flightctl.frames import geodetic_to_ned
+    o = est.output().origin
+    offset = geodetic_to_ned(o.lat_deg, o.lon_deg, o.alt_m, HOME)
+    assert math.hypot(offset[0], offset[1]) < 1.0
+    # the last bad fix arrived at 14.9 s; the checks pass from 17.9 s on, and that fix (valid 110 ms
+    # earlier) reaches the horizon 204 ms after its validity
+    assert 14.9 + 3.0 + 0.204 - 0.116 - 0.004 <= t_origin <= 14.9 + 3.0 + 0.204 - 0.116 + 0.012
+    assert est.output().flags.gps_pos
+
+
+@pytest.mark.physics
+def test_fixes_failing_the_checks_in_flight_are_skipped_then_fusion_stops():
+    """In the air, 3 s of fixes with 5 satellites are skipped (counted), GPS fusion continues;
+    9 s of them stop GPS fusion (7 s without a usable fix, PX4: at 32.8 s), and the flag says so;
+    once fixes pass again for EKF2_REQ_GPS_H / 2, fusion restarts (reset to GPS)."""
+    over = ((20.05, 23.05, (("satellites", 5),)), (26.05, 35.05, (("satellites", 5),)))
+    sc = Scenario(Static(), 38.0, imu=QUIET_IMU, gps=GOOD_GPS, seed=12, gps_overrides=over)
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    samples = samples_of(sc)
+    feed_between(est, samples, 0.0, 24.0, landed=False)
+    assert est.output().flags.gps_pos and est.counters.quality == 30
+    feed_between(est, samples, 24.0, 32.7, landed=False)
+    assert est.output().flags.gps_pos
+    feed_between(est, samples, 32.7, 35.5, landed=False)
+    assert not est.output().flags.gps_pos and est.counters.quality == 120
+    feed_between(est, samples, 35.5, 38.0, landed=False)
+    assert est.output().flags.gps_pos
+
+
+# ---- health, inputs, determinism ---------------------------------------------------------------------
+
+@pytest.mark.physics
+def test_non_finite_and_out_of_order_inputs_are_counted_and_dropped():
+    sc = _quiet_static(12.0)
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    samples = samples_of(sc)
+    feed_between(est, samples, 0.0, 10.0)
+    before = est.output()
+    t = samples[2500].time_usec
+    nan, inf = math.nan, math.inf
+    est.predict(ImuSample(t + 1, (nan, 0.0, -9.81), (0.0, 0.0, 0.0)), 0.004)
+    est.predict(ImuSample(t + 2, (0.0, 0.0, -9.81), (0.0, 0.0, 0.0)), nan)
+    est.predict(ImuSample(t - 10_000, (0.0, 0.0, -9.81), (0.0, 0.0, 0.0)), 0.004)  # older than the last
+    est.fuse_gps(GpsFix(t, nan, 151.0, 30.0, (0.0, 0.0, 0.0), 0.5, 0.8, satellites=12))
+    est.fuse_gps(GpsFix(t, -33.0, 151.0, 30.0, (inf, 0.0, 0.0), 0.5, 0.8, satellites=12))
+    est.fuse_baro(BaroSample(t, pressure_hpa=-1.0))
+    est.fuse_baro(BaroSample(t, altitude_m=inf))
+    est.fuse_mag(MagSample(t, (0.2, nan, 0.4)))
+    est.fuse_mag(MagSample(t - 500_000, (0.2, 0.0, 0.4)))  # older than the last magnetometer sample
+    c = est.counters
+    assert (c.non_finite["imu"], c.non_finite["gps"], c.non_finite["baro"], c.non_finite["mag"]) == (2, 2, 2, 1)
+    assert c.out_of_order["imu"] == 1 and c.out_of_order["mag"] == 1
+    after = est.output()
+    assert after.measurement == before.measurement and after.time_usec == before.time_usec
+    feed_between(est, samples, 10.004, 12.0)
+    e = est.output()
+    assert e.flags.healthy, e.flags.reason
+    assert np.all(np.isfinite(est.covariance()))
+    assert all(math.isfinite(x) for x in (*e.measurement.position, *e.measurement.velocity, *e.position_sd))
+
+
+@pytest.mark.physics
+def test_health_flags_a_gps_velocity_that_disagrees():
+    """A GPS whose velocity reads 3 m/s north while its position says at rest (the gate is 5 sigma
+    of about 0.3 m/s): the velocity innovations fail their gate (counted) and the health flag
+    names them; before, healthy."""
+    sc = Scenario(Static(), 30.0, imu=QUIET_IMU, gps=GOOD_GPS, seed=13,
+                  gps_overrides=((20.0, 30.0, (("vel_ned", (3.0, 0.0, 0.0)),)),))
+    est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    samples = samples_of(sc)
+    feed_between(est, samples, 0.0, 19.9, landed=False)
+    assert est.output().flags.healthy
+    feed_between(est, samples, 19.9, 30.0, landed=False)
+    e = est.output()
+    assert est.counters.rejected["gps_vel"] > 50
+    assert not e.flags.healthy and e.flags.reason == "innovations: gps_vel"
+
+
+@pytest.mark.physics
+def test_same_seeded_inputs_give_bit_identical_outputs():
+    sc = Scenario(Flight(takeoff=12.0, climb=4.0), 24.0, seed=21)
+    outs = []
+    for _ in range(2):
+        est = Estimator(params(EKF2_REQ_GPS_H=2.0))
+        rows = []
+        for s in generate(sc):  # generated afresh: the generator is deterministic too
+            feed(est, s, landed=s.time_usec < 12e6)
+            e = est.output()
+            if e.measurement is not None:
+                rows.append((*e.measurement.position, *e.measurement.quaternion, *e.position_sd, *e.gyro_bias))
+        outs.append(np.array(rows))
+    assert outs[0].shape[0] > 4000
+    assert np.array_equal(outs[0], outs[1])
+    other = Estimator(params(EKF2_REQ_GPS_H=2.0))
+    rec = fly(other, Scenario(Flight(takeoff=12.0, climb=4.0), 24.0, seed=22))
+    assert rec.position.shape != outs[0][:, :3].shape or not np.array_equal(rec.position, outs[0][:, :3])
+
+
+@pytest.mark.unit
+def test_output_is_the_internal_state_through_frames():
+    """The Measurement is the output predictor's NED / FRD state converted by flightctl.frames only."""
+    sc = _quiet_static(3.0)
+    est = Estimator(params())
+    for s in samples_of(sc):
+        feed(est, s)
+    t, q, v, p = est.output_state_ned()
+    m = est.output().measurement
+    assert m.position == vec_ned_to_nwu(p) and m.velocity == vec_ned_to_nwu(v)
+    assert m.quaternion == quat_ned_to_nwu(q)
+    w = est._gyro_latest
+    bg = est.ekf.bg
+    assert m.rates == rates_frd_to_flu(tuple(w[i] - bg[i] for i in range(3)))
+
+
+@pytest.mark.unit
+def test_reset_forgets_everything_but_the_counters():
+    sc = _quiet_static(4.0)
+    est = Estimator(params())
+    for s in samples_of(sc):
+        feed(est, s)
+    assert est.aligned
+    est.counters.non_finite["imu"] = 3
+    est.reset()
+    e = est.output()
+    assert not est.aligned and e.measurement is None and e.origin is None and not e.flags.aligned
+    assert est.counters.non_finite["imu"] == 3 and est.counters.resets["explicit"] == 1
+
+
+# ---- the realistic flight -----------------------------------------------------------------------------
+
+GAZEBO_GPS = GpsSpec(pos_sd=0.0028, pos_tau=0.24, vert_sd=0.0056, white_sd=0.0, vel_sd=0.0126)
+
+
+def flight(seed, gps, yaw_amp=0.0):
+    return Scenario(Flight(yaw_amp=yaw_amp), 84.0, seed=seed, gps=gps)
+
+
+@pytest.mark.physics
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_realistic_flight_on_a_gazebo_class_gps(seed):
+    """The paper's x, y sinusoids at 8 m (plus a 0.5 m vertical oscillation), 64 s, Gazebo's iris IMU
+    with turn-on biases, Gazebo's GPS error model (as its plugin computes it: a few mm, correlated
+    over 0.24 s; 120 ms late), baro 0.1 m + drift, magnetometer noise, EKF2_BARO_NOISE set to the
+    barometer (0.15 m), the rest PX4's defaults.  p95 over the flight: horizontal <= 0.10 m, vertical
+    <= 0.10 m (the issue's targets), and tilt / heading within the bounds of the accelerometer bias:
+    the tilt error of a level vehicle at constant heading is |b_horizontal| / g (unobservable), so
+    tilt p95 <= 1.3 x that + 0.3 deg and heading <= 3 deg."""
+    sc = flight(seed, GAZEBO_GPS)
+    est, rec = run(sc, EKF2_BARO_NOISE=0.15)
+    r = rec.window(sc.motion.circle_start).p95()
+    b = samples_of(sc)[0].accel_bias
+    floor = math.degrees(math.hypot(b[0], b[1]) / GRAVITY_MPS2)
+    assert r["horizontal"] <= 0.10 and r["horizontal_abs"] <= 0.10
+    assert r["vertical"] <= 0.10
+    assert r["tilt_deg"] <= 1.3 * floor + 0.3
+    assert r["heading_deg"] <= 3.0
+    assert rec.healthy[rec.t > sc.motion.circle_start].all()
+
+
+@pytest.mark.physics
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_realistic_flight_yawing_meets_the_attitude_targets(seed):
+    """The same flight yawing +-86 deg (period 20 s): the rotation separates the accelerometer bias
+    from the tilt, and after 20 s of it tilt p95 <= 1 deg and heading p95 <= 3 deg."""
+    sc = flight(seed, GAZEBO_GPS, yaw_amp=1.5)
+    est, rec = run(sc, EKF2_BARO_NOISE=0.15)
+    r = rec.window(sc.motion.circle_start + 20.0).p95()
+    assert r["tilt_deg"] <= 1.0 and r["heading_deg"] <= 3.0
+    assert r["horizontal"] <= 0.10 and r["vertical"] <= 0.10
+
+
+@pytest.mark.physics
+@pytest.mark.parametrize("tau", [10.0, 60.0])
+def test_a_slowly_wandering_gps_error_is_not_removable(tau):
+    """GPS with a 0.5 m Gauss-Markov error of correlation time tau: the horizontal error (absolute,
+    against the truth in the estimator's geodetic frame) follows the GPS's own error: its p95 is
+    within 20 % of the GPS error's p95 and far above 0.10 m, and the optimal linear filter for
+    exactly this sensor model (tests/synthetic_sensors.gauss_markov_floor) is no better than 0.28 m
+    (1-sigma per axis at tau 10 s): the target is not reachable with such a receiver."""
+    sc = flight(1, GpsSpec(pos_sd=0.5, pos_tau=tau))
+    _, rec = run(sc, EKF2_BARO_NOISE=0.15)
+    r = rec.window(sc.motion.circle_start).p95()
+    assert 0.8 * r["gps_horizontal"] <= r["horizontal_abs"] <= 1.2 * r["gps_horizontal"]
+    assert r["horizontal_abs"] > 0.3
+    floor = gauss_markov_floor(0.5, tau, 10.0, 0.05, 0.05, 4e-3, 6e-3)
+    assert floor > 0.28
