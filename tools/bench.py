@@ -14,6 +14,9 @@ Figures, measured with params/paper.params (flightctl) and params/sim_paper.para
   echo_floor_us              a bare pymavlink ping-pong on loopback with the same datagrams, busy-polling
   roundtrip_over_floor       roundtrip p50 / echo floor p50
   nospin_*                   latency, round trip, missed deadlines with LOOP_SPIN_US = SIM_SPIN_US = 0
+  estimator_step_us          flightctl.estimation per IMU sample (the sample's GPS / baro / mag fusion calls,
+                             predict and output), 250 Hz IMU, 10 Hz GPS, 50 Hz baro, 100 Hz mag, on the
+                             synthetic paper flight of tests/synthetic_sensors.py, from alignment on
 Timings on a shared 2-core machine are noisy: compare the ratios of one run.
 """
 from __future__ import annotations
@@ -82,6 +85,43 @@ def bench_steps(ctrl, sim_params, seconds: float = 10.0):
         ctrl_ns.append(t1 - t0)
         plant_ns.append(t2 - t1)
     return percentiles(np.array(ctrl_ns) * 1e-3), percentiles(np.array(plant_ns) * 1e-3)
+
+
+def bench_estimator(seconds: float = 84.0) -> dict:
+    """Time one IMU sample of the estimator as a flight loop calls it: the sample's GPS, baro and mag
+    messages (queued), predict (output predictor every sample, the filter every 12 ms with the
+    fusions due) and output(); the synthetic paper flight (tests/synthetic_sensors.py, Gazebo's
+    iris IMU, GPS 10 Hz 120 ms late, baro 50 Hz, mag 100 Hz), every sample from alignment on."""
+    sys.path.insert(0, str(ROOT))
+    from flightctl.estimation import BaroSample, Estimator, GpsFix, estimator_params
+    from tests.synthetic_sensors import FIELD, Flight, Scenario, generate
+    scenario = Scenario(Flight(), seconds, seed=1)
+    samples = generate(scenario)
+    params = estimator_params()
+    params.set("EKF2_MAG_DECL", FIELD[2])
+    est = Estimator(params)
+    clock = time.perf_counter_ns
+    takeoff_us = int(scenario.motion.takeoff * 1e6)
+    step_ns = []
+    for s in samples:
+        est.set_landed(s.time_usec < takeoff_us)
+        t0 = clock()
+        for m in s.messages:
+            if type(m) is GpsFix:
+                est.fuse_gps(m)
+            elif type(m) is BaroSample:
+                est.fuse_baro(m)
+            else:
+                est.fuse_mag(m)
+        est.predict(s.imu, s.dt)
+        est.output()
+        t1 = clock()
+        if est.aligned:
+            step_ns.append(t1 - t0)
+    result = percentiles(np.array(step_ns) * 1e-3)
+    result["mean"] = float(np.mean(step_ns) * 1e-3)
+    result["samples"] = len(step_ns)
+    return result
 
 
 def bench_inprocess(ctrl, sim_params) -> float:
@@ -178,6 +218,8 @@ def main(argv=None) -> int:
     results["controller_step_us"], results["plant_step_us"] = bench_steps(ctrl, sim_params)
     log("controller steps with the translational loop (declared defaults, 10 s)")
     results["controller_step_trn_us"], _ = bench_steps(default_params().as_dict(), sim_params)
+    log("estimator steps (84 s of the synthetic paper flight)")
+    results["estimator_step_us"] = bench_estimator()
     log("in-process flight (50 s)")
     results["inprocess_realtime_factor"] = bench_inprocess(ctrl, sim_params)
     with tempfile.TemporaryDirectory() as tmp:
@@ -223,7 +265,8 @@ def print_table(r: dict) -> None:
             return f"{v:.4g}"
         return str(v)
     print(f"\n{'figure':<28} value")
-    for key in ("controller_step_us", "controller_step_trn_us", "plant_step_us", "inprocess_realtime_factor", "lockstep_realtime_factor",
+    for key in ("controller_step_us", "controller_step_trn_us", "plant_step_us", "estimator_step_us",
+                "inprocess_realtime_factor", "lockstep_realtime_factor",
                 "lockstep_wall_s", "latency_us", "realtime_compute_us", "roundtrip_us", "missed_deadline_fraction",
                 "echo_floor_us", "roundtrip_over_floor", "realtime_rmse_position", "nospin_latency_us",
                 "nospin_roundtrip_us", "nospin_missed_deadline_fraction", "nospin_echo_floor_us",

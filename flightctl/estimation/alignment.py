@@ -13,7 +13,8 @@ Gazebo iris turn-on sigma of 0.196 m/s^2, 1.1 deg per axis), and with a level ve
 heading no later measurement separates the two (a yaw rotation does); that tilt error enters the
 tilt-compensated heading multiplied by tan(inclination) about the north axis.
 
-The rest detector (per IMU sample, plain floats): low-passed (tau 0.5 s) squared body rate below
+The rest detector (once per filter period, on the interval's mean rate and specific force, plain
+floats): low-passed (tau 0.5 s) squared body rate below
 EST_REST_GYR^2, low-passed squared deviation of the specific force from its own low-pass below
 EST_REST_ACC^2, its norm within EST_REST_ACC of g, and, when a GPS fix arrived within a second, a
 GPS speed below EST_REST_VEL (a constant acceleration or velocity does not show in the IMU).
@@ -31,7 +32,7 @@ MIN_MAG_SAMPLES = 5
 
 
 class RestDetector:
-    """Is the vehicle at rest?  ``update`` per IMU sample; ``rest_us`` how long it has been."""
+    """Is the vehicle at rest?  ``update`` per down-sampled IMU interval; ``rest_us`` how long it has been."""
 
     def __init__(self, gyro_thr: float, accel_thr: float, vel_thr: float):
         self.gyro_thr2 = gyro_thr * gyro_thr

@@ -144,7 +144,13 @@ class ErrorStateEkf:
         p[1] += (v1 + n1) * half
         p[2] += (v2 + n2) * half
         v[0], v[1], v[2] = n0, n1, n2
-        self.q = quat_unit(quat_mul(self.q, quat_exp(rx, ry, rz)))
+        a2 = rx * rx + ry * ry + rz * rz
+        if a2 < 0.01:  # fourth-order small-angle quaternion (|delta angle| < 0.1 rad per step)
+            k = 0.5 - a2 * (1.0 / 48.0)
+            e = (1.0 - a2 * (0.125 - a2 * (1.0 / 384.0)), k * rx, k * ry, k * rz)
+        else:
+            e = quat_exp(rx, ry, rz)
+        self.q = quat_unit(quat_mul(self.q, e))
         self.R = quat_to_matrix(self.q)
 
         # covariance: F = I + dt * (blocks), P = F P F^T + Q
@@ -270,7 +276,8 @@ class ErrorStateEkf:
             e = (e0, kk * rx, kk * ry, kk * rz)
         else:
             e = quat_exp(rx, ry, rz)
-        self.q = quat_unit(quat_mul(e, self.q))
+        # exp(dtheta) is unit to fourth order: the product is renormalised at the next prediction
+        self.q = quat_mul(e, self.q)
         self.R = quat_to_matrix(self.q)
         v, p, bg, ba = self.v, self.p, self.bg, self.ba
         v[0] += dx[3]

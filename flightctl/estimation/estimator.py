@@ -393,7 +393,7 @@ class Estimator:
             else:
                 c.rejected["gps_pos"] += 1
         if ctrl & GPS_CTRL_HGT:
-            self._fuse_height("gps_hgt", td, -d, hgt_var, cfg.baro_gate, reference=cfg.hgt_ref != HGT_REF_BARO)
+            self._fuse_height("gps_hgt", td, -d, hgt_var, cfg.baro_gate, reference=self._gps_is_height_ref())
         # persistent rejection: reset to GPS (PX4 shouldResetGpsFusion)
         t_pos, t_vel = last["gps_pos"], last["gps_vel"]
         pos_out = ctrl & GPS_CTRL_HPOS and (t_pos is None or td - t_pos > RESET_TIMEOUT_US)
@@ -410,7 +410,7 @@ class Estimator:
             return
         self._reset_horizontal_to_gps(td, n, e, vel, vel_var, pos_var)
         if ctrl & GPS_CTRL_HGT:
-            self._reset_height_source("gps_hgt", td, -d, hgt_var, reference=self.cfg.hgt_ref != HGT_REF_BARO)
+            self._reset_height_source("gps_hgt", td, -d, hgt_var, reference=self._gps_is_height_ref())
         self._gps_fusing = True
         self._fake_pos = None
 
@@ -440,6 +440,11 @@ class Estimator:
             self._stop_gps()  # PX4: "GPS data stopped"
 
     # ---- height: barometer and GPS ---------------------------------------------------------
+    def _gps_is_height_ref(self) -> bool:
+        """GPS height is the reference when EKF2_HGT_REF says so, or when the barometer is off
+        (EKF2_BARO_CTRL 0); the other height sensor is fused with the offset state."""
+        return self._active.hgt_ref != HGT_REF_BARO or not self.cfg.baro_ctrl
+
     def _height_row(self, reference: bool):
         return ((POS + 2, -1.0),) if reference else ((POS + 2, -1.0), (HB, 1.0))
 
@@ -496,7 +501,7 @@ class Estimator:
         if self._baro_offset is None:
             self._baro_offset = h + self.ekf.p[2]
         self._fuse_height("baro", td, h - self._baro_offset, cfg.baro_noise ** 2, cfg.baro_gate,
-                          reference=cfg.hgt_ref == HGT_REF_BARO)
+                          reference=not self._gps_is_height_ref())
 
     # ---- magnetometer heading ----------------------------------------------------------------
     def _control_mag(self, td: int, m) -> None:

@@ -105,7 +105,7 @@ EST_DECLARATIONS: tuple[Param, ...] = (
     _int("EKF2_HGT_REF", 0, 0, 1, "-", "Height reference: 0 barometer, 1 GPS (PX4 default 1)",
          "The other height sensor is fused with an offset state (EST_HGT_B_NSD).  PX4 defaults to GPS; we to"
          " the barometer, whose drift over a flight of minutes is far below a GPS receiver's slowly"
-         " wandering vertical error.  PX4's 2 (range) and 3 (vision) are not supported."),
+         " wandering vertical error.  PX4's 2 (range) and 3 (vision) are not supported.", reboot=True),
     _real("EKF2_MAG_DECL", PROJECT_DECLINATION_DEG, -180.0, 180.0, "deg", "Magnetic declination (east positive)",
           "PX4 defaults to 0 and looks the World Magnetic Model up at the first fix (EKF2_DECL_TYPE); we have no"
           " WMM, so the default is the declination of the project's Earth field (flightctl.atmosphere, PX4"
