@@ -19,7 +19,8 @@ from flightctl.estimation import (EST_DECLARATIONS, BaroSample, Estimator, GpsFi
 from flightctl.estimation.buffers import ImuDownSampler, OutputPredictor
 from flightctl.estimation.ekf import ErrorStateEkf, quat_exp, quat_mul, rotation_error
 from flightctl.estimation.params import EstimatorConfig
-from flightctl.frames import quat_ned_to_nwu, quat_nwu_to_ned, rates_frd_to_flu, vec_ned_to_nwu
+from flightctl.frames import (quat_ned_to_nwu, quat_nwu_to_ned, rates_flu_to_frd, rates_frd_to_flu, vec_flu_to_frd,
+                              vec_ned_to_nwu)
 from flightctl.params import NAME_MAX, ParamSet
 from flightctl.rotations import euler_to_quat, quat_to_matrix
 from tests.synthetic_sensors import (FIELD, Flight, GpsSpec, ImuSpec, LinearAcceleration, Scenario, Static,
@@ -271,11 +272,11 @@ def test_static_vehicle_biases_converge():
             t_align = t
         if t_align is not None and abs(t - (t_align + 5.0)) < 0.002:
             e = est.output()
-            gb = rates_frd_to_flu(e.gyro_bias)  # back to FRD (the same sign flips both ways)
+            gb = rates_flu_to_frd(e.gyro_bias)  # the estimate is FLU, the truth FRD
             assert max(abs(gb[i] - s.gyro_bias[i]) for i in range(3)) < 5e-4
     e = est.output()
     s = samples[-1]
-    ba = rates_frd_to_flu(e.accel_bias)
+    ba = vec_flu_to_frd(e.accel_bias)
     assert abs(ba[2] - s.accel_bias[2]) < 0.03
     # tilt + bias explain the horizontal specific force
     q = quat_nwu_to_ned(e.measurement.quaternion)
@@ -304,7 +305,7 @@ def test_constant_rotation_tracks_and_makes_the_accelerometer_bias_observable():
             error[t] = math.sqrt(sum(c * c for c in rotation_error(s.quaternion, q)))
         if abs(t - 55.0) < 0.002:
             e = est.output()
-            ba = rates_frd_to_flu(e.accel_bias)
+            ba = vec_flu_to_frd(e.accel_bias)
             assert max(abs(ba[i] - s.accel_bias[i]) for i in range(3)) < 0.05
             q = quat_nwu_to_ned(e.measurement.quaternion)
             assert tilt_between(q, s.quaternion) < 0.2 * DEG
@@ -344,16 +345,17 @@ def test_gps_is_fused_at_its_time_of_validity():
     period late.  The horizon itself is EKF2_DELAY_MAX (200 ms, 17 periods of 12 ms = 204 ms)."""
     sc = _quiet_static(20.0, delay=0.11)
     est = Estimator(params(EKF2_REQ_GPS_H=2.0))
-    seen = set()
+    receipts, fused = [], []
     for s in samples_of(sc):
+        receipts += [m.time_usec for m in s.messages if isinstance(m, GpsFix)]
         feed(est, s)
-        if est.last_gps_fusion is not None and est.last_gps_fusion not in seen:
-            t_valid, t_fused = est.last_gps_fusion
-            seen.add(est.last_gps_fusion)
-            receipt = t_valid + 110_000 + 6000  # the queue subtracted the delay and half a period
-            assert abs(t_fused - (receipt - 110_000)) <= 6000
+        if est.last_gps_fusion is not None and (not fused or est.last_gps_fusion != fused[-1]):
+            fused.append(est.last_gps_fusion)
             assert est.horizon_us == 204_000
-    assert len(seen) > 100
+            # fused at the filter time of the newest received fix that is due, as EKF2 does
+            newest_due = max(r for r in receipts if r - 110_000 - 6000 <= est.last_gps_fusion[1])
+            assert abs(est.last_gps_fusion[1] - (newest_due - 110_000)) <= 6000
+    assert len(fused) > 150 and len(fused) >= len(receipts) - 25  # every fix after the GPS start
 
 
 @pytest.mark.physics
@@ -436,7 +438,6 @@ def test_a_50_m_jump_is_rejected_and_a_persistent_offset_reset_as_px4_does():
     # the last fused position was valid at 24.9 - 0.116 s; 14 s of filter time later, plus the horizon
     assert t_reset is not None and 24.9 - 0.116 + 14.0 + 0.204 - 0.012 <= t_reset <= 24.9 - 0.116 + 14.0 + 0.204 + 0.012
     assert est.counters.resets["gps_pos"] == 1
-    north = quat_ned_to_nwu  # noqa: F841 (frames are exercised through the output)
     assert est.output().measurement.position[0] == pytest.approx(50.0, abs=0.5)
 
 

@@ -131,7 +131,7 @@ class ErrorStateEkf:
         bg, ba = self.bg, self.ba
         rx, ry, rz = dang[0] - bg[0] * dt, dang[1] - bg[1] * dt, dang[2] - bg[2] * dt
         ux, uy, uz = dvel[0] - ba[0] * dt, dvel[1] - ba[1] * dt, dvel[2] - ba[2] * dt
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R = self.R
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R
         dvn = r00 * ux + r01 * uy + r02 * uz
         dve = r10 * ux + r11 * uy + r12 * uz
         dvd = r20 * ux + r21 * uy + r22 * uz

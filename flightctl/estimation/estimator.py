@@ -33,7 +33,7 @@ from flightctl.atmosphere import isa_pressure_altitude_m
 from flightctl.control.types import Measurement
 from flightctl.estimation.alignment import Aligner, RestDetector, wrap_pi
 from flightctl.estimation.buffers import ImuDownSampler, ObservationBuffer, OutputPredictor
-from flightctl.estimation.ekf import BA, BG, HB, N_STATES, POS, TH, VEL, ErrorStateEkf, quat_exp
+from flightctl.estimation.ekf import BA, BG, HB, N_STATES, POS, TH, VEL, ErrorStateEkf
 from flightctl.estimation.gps import GpsChecks, local_ned, make_origin
 from flightctl.estimation.params import (GPS_CTRL_HGT, GPS_CTRL_HPOS, GPS_CTRL_VEL, HGT_REF_BARO,
                                          EstimatorConfig)
@@ -709,4 +709,4 @@ class Estimator:
         return self._gps_checks.failing()
 
 
-__all__ = ["Estimator", "quat_exp"]
+__all__ = ["Estimator"]
