@@ -563,6 +563,22 @@ def test_same_seeded_inputs_give_bit_identical_outputs():
 
 
 @pytest.mark.unit
+def test_a_numerical_failure_restarts_the_filter_and_never_reaches_the_output():
+    sc = _quiet_static(6.0)
+    est = Estimator(params())
+    samples = samples_of(sc)
+    feed_between(est, samples, 0.0, 3.0)
+    assert est.aligned
+    est.ekf.P[4, 7] = math.nan  # as a numerical fault would
+    feed_between(est, samples, 3.0, 3.02)
+    e = est.output()
+    assert not est.aligned and e.measurement is None and est.counters.resets["numerical"] == 1
+    assert not e.flags.healthy and "numerical" in e.flags.reason
+    feed_between(est, samples, 3.02, 6.0)  # still at rest: it aligns again
+    assert est.aligned and all(math.isfinite(x) for x in est.output().measurement.position)
+
+
+@pytest.mark.unit
 def test_output_is_the_internal_state_through_frames():
     """The Measurement is the output predictor's NED / FRD state converted by flightctl.frames only."""
     sc = _quiet_static(3.0)

@@ -54,9 +54,38 @@ accelerations.  A cascade would have to throw that coupling away (or model it tw
 error-state filter keeps it, at the price of one 16 x 16 covariance, which numpy handles in about
 15 us per filter step here.
 
+- The magnetometer heading row carries its tilt terms (d heading = dtheta_D - tan(I) (cos d
+  dtheta_N + sin d dtheta_E)) with the tilt gains zeroed (PX4's update_tilt = false): the heading
+  knows that a tilt error turns it, the magnetometer never tilts the vehicle.
+
+What the sensors allow (tests/test_estimation.py, the synthetic paper flight at 8 m, Gazebo's iris
+IMU with turn-on biases, GPS 10 Hz 120 ms late, p95 over 64 s, seeds 1-3):
+- A level vehicle at constant heading cannot tell a horizontal accelerometer bias b from a tilt
+  of b / g (Gazebo's turn-on sigma 0.196 m/s^2: 1.1 deg per axis), and the tilt-compensated
+  magnetometer turns that into tan(I) times as much heading error: tilt p95 1.3-2.8 deg, heading
+  0.8-4.2 deg on the paper's (yaw 0) flight.  A yaw rotation separates them: yawing +-86 deg,
+  tilt 0.28-0.66 deg and heading 0.33-0.64 deg p95.  EKF2 has the same limitation.
+- Horizontal position follows the receiver's error wherever it is slower than the filter: with
+  Gazebo's own GPS model (a few mm) 0.033-0.048 m p95 (EKF2 on Gazebo is reported at 5-7.5 cm);
+  with a 0.5 m Gauss-Markov error of 10 s 0.83-1.16 m, within 10 % of the receiver's own p95.  No
+  filter reaches 0.10 m there: the optimal linear filter for exactly that sensor model (GPS error
+  as a state) reaches 0.44 m (tests/synthetic_sensors.gauss_markov_floor); any error slower than
+  about 1 s or larger than about 0.1 m rules 0.10 m out.
+- Height with the barometer as reference follows its drift: 0.079-0.102 m p95 with the barometer
+  noise set to the sensor's (EKF2_BARO_NOISE 0.15); with PX4's 3.5 m the short-term height comes
+  from the GPS, 0.12-0.18 m on Gazebo's GPS and 0.29-0.34 m on the 0.5 m one.
+- estimator_step_us (tools/bench.py, this 2-core VM, CPython 3.11, numpy 2.4): p50 14-23 us per
+  IMU sample (two samples in three run only the output predictor), p99 170-320 us (a filter step
+  with a GPS fix), mean 43-75 us, depending on what else the machine runs.
+
 Not done (see the issue): optical flow, range finder, vision, airspeed, drag, 3-axis magnetometer
-fusion with field states, the EKF-GSF yaw emergency estimator, the WMM declination lookup, IMU
-position offsets (EKF2_IMU_POS_*, EKF2_GPS_POS_*), multiple IMUs, accelerometer clipping handling.
+fusion with field states (EKF2_MAG_TYPE 0's in-flight mode, EKF2_MAG_NOISE / EKF2_MAG_GATE: we
+declare EKF2_HEAD_NOISE / EKF2_HDG_GATE, which heading fusion uses), the EKF-GSF yaw emergency
+estimator, the WMM declination lookup (EKF2_DECL_TYPE), IMU and antenna position offsets
+(EKF2_IMU_POS_*, EKF2_GPS_POS_*), multiple IMUs and EKF instances, accelerometer clipping, bias
+learning inhibition (EKF2_ABL_ACCLIM / GYRLIM), the barometer ground-effect dead zone, GPS
+position-error states (which would halve the error above, still far from 0.10 m), earth rotation
+(7e-5 rad/s, below the gyro bias noise).
 """
 from flightctl.estimation.estimator import Estimator
 from flightctl.estimation.params import EST_DECLARATIONS, EstimatorConfig, estimator_params

@@ -257,14 +257,5 @@ class OutputPredictor:
                     c[i] += delta[i]
                     x[i] += delta[i]
 
-    def rotate(self, dq) -> None:
-        """Apply the earth-frame rotation ``dq`` to the present and the whole history."""
-        self.q = quat_unit(quat_mul(dq, self.q))
-        self.R = quat_to_matrix(self.q)
-        hist = list(self._hist)
-        self._hist.clear()
-        for t, q, v, p in hist:
-            self._hist.append((t, quat_unit(quat_mul(dq, q)), v, p))
-
 
 __all__ = ["ImuEntry", "ImuDownSampler", "ObservationBuffer", "OutputPredictor", "rotation_error"]

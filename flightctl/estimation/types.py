@@ -97,7 +97,8 @@ class EstimatorFlags:
     gps_hgt: bool = False            # fusing GPS height
     baro_hgt: bool = False           # fusing barometric height
     mag_hdg: bool = False            # fusing magnetic heading
-    dead_reckoning: bool = False     # no horizontal aiding for EKF2_NOAID_TOUT: position not valid
+    dead_reckoning: bool = False     # no GPS position / velocity fused for EKF2_NOAID_TOUT (or never):
+    #                                  the horizontal position is not valid, whatever ``healthy`` says
     healthy: bool = False
     reason: str = "not aligned"
 
