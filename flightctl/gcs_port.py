@@ -7,11 +7,15 @@ The gate (:meth:`GcsPort.admit`) ignores and counts, in :attr:`GcsPort.ignored`:
 - ``own_sysid``: a message from our own system id;
 - ``not_allowed``: from a system id the allow list refuses (``GCS_SYSID_ALLOW``: 0 admits any id
   but ours, as PX4 does, since QGroundControl and MAVProxy use 255 and MAVSDK 245; N admits only N);
-- ``wrong_target``: target_system / target_component neither ours nor 0 (broadcast).
+- ``wrong_target``: target_system / target_component neither ours nor 0 (broadcast);
+- ``other_gcs``: from another system id than the ground station admitted (a second ground
+  station, or a stranger, on the same address: the link's peer lock already drops other
+  addresses, as ``wrong_peer``).
 
 While no ground station has been admitted the link's peer lock is released after an ignored
-message, so a stranger cannot take the port; once admitted, a ground station keeps it until it is
-lost (no HEARTBEAT for FS_GCS_T: the owner calls :meth:`GcsPort.release`).
+message, so a stranger cannot take the port; once admitted, a ground station (its address and its
+system id) keeps it until it is lost (no HEARTBEAT for FS_GCS_T: the owner calls
+:meth:`GcsPort.release`), and only then may another take over.
 
 Admitted messages that are answered with a refusal are counted in :attr:`GcsPort.refused`:
 ``command_denied``, ``command_unsupported``, ``param_refused`` (a PARAM_SET the registry
@@ -32,7 +36,7 @@ SERVICE_PERIOD_S = 0.005       # real work at most every 5 ms; also the shortest
 PARAMS_PER_SERVICE = 5         # parameter list pace: ~1 PARAM_VALUE per ms, no burst floods a GCS
 STATUSTEXT_CHARS = 50
 ALLOW_PARAM = "GCS_SYSID_ALLOW"
-IGNORED = ("own_sysid", "not_allowed", "wrong_target")
+IGNORED = ("own_sysid", "not_allowed", "wrong_target", "other_gcs")
 REFUSED = ("command_denied", "command_unsupported", "param_refused", "param_unknown", "param_list_flood")
 
 
@@ -170,6 +174,8 @@ class GcsPort:
             reason = "own_sysid"
         elif allowed and src != allowed:
             reason = "not_allowed"
+        elif self.gcs_system is not None and src != self.gcs_system:
+            reason = "other_gcs"
         elif (getattr(msg, "target_system", 0) not in (0, self.link.source_system)
               or getattr(msg, "target_component", 0) not in (0, self.link.source_component)):
             reason = "wrong_target"

@@ -204,7 +204,7 @@ class FlightLoop:
             # descend where the landing began, on through the ground until the land detector
             # says landed (the reference below the ground winds the thrust down, as PX4's
             # velocity setpoint does)
-            self.trajectory = LandHere(here, t, yaw=yaw)
+            self.trajectory = LandHere(here, t, float(self.params["MPC_LAND_SPEED"]), yaw=yaw)
             if old is Mode.FAILSAFE and self.controller is not None:
                 self.controller.reset()  # its observer is stale after the gap
         elif new is Mode.FAILSAFE:
@@ -295,7 +295,7 @@ class FlightLoop:
         transport = self.transport
         if timed:
             compute_ns = time.perf_counter_ns() - compute_start
-        transport.send_step(time_usec, reference, commands, modes.armed, modes.mode is Mode.LAND)
+        transport.send_step(time_usec, reference, commands, modes.armed, flown_mode is Mode.LAND)
         if timed:
             sent_ns = transport.now_ns()
             realtime = transport.realtime

@@ -12,7 +12,6 @@ from flightctl.control.types import Reference
 from flightctl.trajectory import Hover, Step, Waypoints
 
 TAKEOFF_TIME_S = 8.0        # ground start: climb to the mission's first point in this time
-LAND_RATE_MPS = 0.5         # a commanded or failsafe landing descends at this rate
 ENDS_ON_GROUND_M = 0.05     # a mission whose last point is this low (m, up from home) ends in a landing
 ZERO3 = (0.0, 0.0, 0.0)
 
@@ -72,14 +71,14 @@ class Shifted:
 
 
 class LandHere:
-    """Land where the vehicle is: hold x, y and descend at a constant rate from loop time t0, on
+    """Land where the vehicle is: hold x, y and descend at ``descent_rate`` (MPC_LAND_SPEED) from loop time t0, on
     through the ground: the reference keeps sinking until the land detector says landed (the
     growing error winds the thrust down, as PX4's landing velocity setpoint does).  No end of its
     own (``duration`` is infinite): the landing ends when the vehicle is landed."""
 
     duration = math.inf
 
-    def __init__(self, position, t0: float, descent_rate: float = LAND_RATE_MPS, yaw: float = 0.0):
+    def __init__(self, position, t0: float, descent_rate: float, yaw: float = 0.0):
         self.position, self.t0, self.rate, self.yaw = tuple(position), t0, descent_rate, yaw
 
     def sample(self, t: float):

@@ -161,6 +161,8 @@ def parameter_problems(params, rate_hz: float) -> list[str]:
             problems.append(f"{name} {params[name]:g} at {rate_hz:g} Hz: k1 dt {params[name] * dt:.2f} > {EULER_LIMIT:g}")
     if params["FS_LOST_T"] < params["FS_STATE_T"]:
         problems.append("FS_LOST_T is shorter than FS_STATE_T")
+    if params["MPC_LAND_SPEED"] < 1.1 * params["LNDMC_Z_VEL_MAX"]:
+        problems.append("MPC_LAND_SPEED is below 1.1 LNDMC_Z_VEL_MAX: the land detector would not see a landing")
     if params["LND_MIN_THR"] > params["LND_LOW_THR"]:
         problems.append("LND_MIN_THR is above LND_LOW_THR (maybe-landed would need less thrust than ground contact)")
     try:

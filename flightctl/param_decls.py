@@ -121,6 +121,7 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           "Also bounded by the tilt limit: g tan(GDN_TILT_MAX)."),
     _real("MPC_ACC_UP_MAX", 4.0, 0.1, 20.0, "m/s^2", "Largest upward acceleration of a mission"),
     _real("MPC_ACC_DOWN_MAX", 3.0, 0.1, 20.0, "m/s^2", "Largest downward acceleration of a mission"),
+    _real("MPC_LAND_SPEED", 0.7, 0.3, 3.0, "m/s", "Descent rate of a landing (commanded, at a mission's end, after a failsafe)"),
     _real("MPC_JERK_AUTO", 4.0, 0.1, 100.0, "m/s^3", "Largest jerk of a mission's legs"),
     # --- LOOP: rates ------------------------------------------------------------------------
     _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",

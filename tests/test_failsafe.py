@@ -9,6 +9,7 @@ reaction bound is the specified one plus a scheduling allowance, and the figure 
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import math
 import os
@@ -21,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from flightctl.link import MavLink, mavlink
-from flightctl.modes import Mode
+from flightctl.modes import Mode, px4_mode
 from flightctl.param_decls import default_params
 from ports import free_port
 
@@ -191,8 +192,8 @@ def test_state_loss_in_the_air_hover_then_descend_then_land_when_it_returns(tmp_
     for m in descend:
         assert list(m.controls[:4]) == pytest.approx([HOVER_U * math.sqrt(0.8)] * 4, abs=1e-6)
     assert len(first_pause) > 0.3 * RATE_HZ  # at the control rate
-    in_failsafe = [hb for hb in gcs.heartbeats if hb.custom_mode == Mode.FAILSAFE.code]  # 1 Hz: the last loss
-    assert in_failsafe and all(hb.system_status == mavlink.MAV_STATE_CRITICAL for hb in in_failsafe)
+    in_failsafe = [hb for hb in gcs.heartbeats if hb.system_status == mavlink.MAV_STATE_CRITICAL]  # 1 Hz: the last loss
+    assert in_failsafe and all(hb.custom_mode == px4_mode(Mode.FAILSAFE) for hb in in_failsafe)  # AUTO.LAND
     assert any("-> failsafe" in text for text in gcs.texts) and any("failsafe -> land" in text for text in gcs.texts)
     texts = [e["text"] for e in s["events"]]
     assert any(t.startswith("mode mission -> failsafe") for t in texts)
@@ -204,7 +205,9 @@ def test_state_loss_in_the_air_hover_then_descend_then_land_when_it_returns(tmp_
     assert last_t - lost_again < 1.5 + SLACK_S + 0.5
 
 
-def test_state_loss_on_the_ground_cuts_the_motors(tmp_path):
+def test_state_loss_on_the_ground_disarms(tmp_path):
+    """Armed on the ground (the spool-up, motors idle), the state stops: disarmed within
+    FS_STATE_T, the armed flag off on the next command; then FS_LOST_T ends the flight (3)."""
     fs = params_file(tmp_path, FS_STATE_T=0.3, FS_LOST_T=1.0)
     vehicle, summary = FakeVehicle(z_up=0.0), tmp_path / "fc.json"
     try:
@@ -218,16 +221,17 @@ def test_state_loss_on_the_ground_cuts_the_motors(tmp_path):
     finally:
         vehicle.close()
     texts = [e["text"] for e in json.loads(summary.read_text())["events"]]
-    assert texts[:2] == ["mode disarmed -> ground: armed on the ground", "mode ground -> takeoff: taking off"]
+    assert texts[0] == "mode disarmed -> ground: armed on the ground"
+    assert "mode ground -> disarmed: state lost on the ground: disarmed" in texts
     armed_before = [m for t, m in vehicle.commands if t <= lost_at]
     assert armed_before and all(m.mode & 128 for m in armed_before), ([m.mode for m in armed_before], texts)
+    assert all(list(m.controls[:4]) == [0.0] * 4 for m in armed_before)  # idle: the spool-up
     cut = [(t, m) for t, m in vehicle.commands if t > lost_at + 0.1]  # past the last sample's answer
     assert cut, "no command after the loss"
     t_cut, first = cut[0]
     assert list(first.controls[:4]) == [0.0] * 4 and not first.mode & 128
-    print(f"\nground cut {1000 * (t_cut - lost_at):.1f} ms after the last sample")
+    print(f"\nground disarm {1000 * (t_cut - lost_at):.1f} ms after the last sample")
     assert t_cut - lost_at <= 0.3 + 2 * PERIOD_S + SLACK_S
-    assert "mode takeoff -> disarmed: state lost on the ground: motors cut" in texts
 
 
 # --- the other process dies ------------------------------------------------------------------------
@@ -287,7 +291,7 @@ def test_sim_bridge_zeroes_the_motors_when_flightctl_is_killed(tmp_path):
     assert falling and max(map(abs, falling)) < 2.0  # motors at zero: free fall (real time steps on)
 
 
-def test_flightctl_reports_a_crashed_simulator_and_exits_3(tmp_path):
+def test_flightctl_reports_a_crashed_bundled_simulator_and_exits_4(tmp_path):
     summary = tmp_path / "fc.json"
     with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
                   "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--summary-json", str(summary)],
@@ -303,7 +307,7 @@ def test_flightctl_reports_a_crashed_simulator_and_exits_3(tmp_path):
         status = fc.wait(20)
         took = time.monotonic() - killed
         err = fc.stderr_text()
-    assert status == 3, err
+    assert status == 4, err  # the bundled sim_bridge failed, in its own words
     assert "sim_bridge exited with status -9" in err and took < 1.0 + 2 * SLACK_S
     s = json.loads(summary.read_text())
     assert s["end"] == "vehicle_lost" and s["steps"] > 0
@@ -320,25 +324,29 @@ def wait_until_logged(fc, log: Path, size: int, timeout: float = 30.0) -> None:
         time.sleep(0.05)
 
 
-def test_sigterm_mid_flight_logs_every_step_and_zeroes_the_motors(tmp_path):
+def test_sigterm_mid_flight_lands_logs_every_step_then_disarms(tmp_path):
+    """SIGTERM in the air (FS_TERM_ACT 0): the vehicle lands where it is, is disarmed once
+    landed, and flightctl exits 128 + SIGTERM; every step is in the log, no command in the air
+    is zero, the last one (on the ground, disarmed) is."""
     log, summary = tmp_path / "log", tmp_path / "fc.json"
     with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
                   "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--log", str(log),
                   "--summary-json", str(summary)], tmp_path, "fc") as fc:
         wait_until_logged(fc, log, 300_000)
         os.kill(fc.pid, signal.SIGTERM)
-        status = fc.wait(20)
+        status = fc.wait(60)
         err = fc.stderr_text()
     assert status == 128 + signal.SIGTERM, err
     s = json.loads(summary.read_text())
-    assert s["end"] == "signal" and s["mode"] == "disarmed" and 0 < s["steps"] < 12500
+    assert s["end"] == "signal" and s["mode"] == "disarmed"
+    texts = [e["text"] for e in s["events"]]
+    assert any(t.startswith("mode mission -> land: SIGTERM: landing before exit") for t in texts), texts
+    assert texts[-1] == "mode land -> disarmed: landed"
     rows = (log / "controller.csv").read_text().splitlines()
     assert len(rows) == s["steps"] + 1
+    header = rows[0].split(",")
     times = [int(r.split(",")[1]) for r in rows[1:]]
     assert times == [4000 * (k + 1) for k in range(len(times))]  # every step, none missing, to the last
-    last = rows[-1].split(",")
-    header = rows[0].split(",")
-    assert [float(last[header.index(f"u{i}")]) for i in range(1, 5)] == [0.0] * 4  # motors to zero
     from pymavlink import mavutil
     reader = mavutil.mavlink_connection(str(log / "vehicle.tlog"))
     commands = []
@@ -346,12 +354,18 @@ def test_sigterm_mid_flight_logs_every_step_and_zeroes_the_motors(tmp_path):
         if m.get_type() == "HIL_ACTUATOR_CONTROLS":
             commands.append(m)
     reader.close()
-    assert len(commands) == s["steps"] + 1  # one per step, and the immediate zero command
-    assert list(commands[-1].controls[:4]) == [0.0] * 4 and not commands[-1].mode & 128
-    assert "SIGTERM: motors to zero" in (log / "events.txt").read_text()
+    assert len(commands) == s["steps"]  # one per step
+    armed = [m for m in commands if m.mode & 128]
+    assert armed and commands[-1] is not armed[-1] and not commands[-1].mode & 128
+    assert list(commands[-1].controls[:4]) == [0.0] * 4  # disarmed on the ground
+    z = header.index("z")
+    in_air = [r.split(",") for r in rows[1:] if float(r.split(",")[z]) > 0.3]
+    assert in_air and all(max(float(r[header.index(f"u{i}")]) for i in range(1, 5)) > 0.0 for r in in_air)
 
 
-def test_sigterm_with_fs_term_act_land_lands_first(tmp_path):
+def test_sigterm_with_fs_term_act_hold_holds_and_a_second_one_lands(tmp_path):
+    """FS_TERM_ACT 1: the first SIGTERM holds where the vehicle is, the second lands, and the
+    flight ends disarmed on the ground (128 + SIGTERM)."""
     fs = params_file(tmp_path, FS_TERM_ACT=1)
     log, summary = tmp_path / "log", tmp_path / "fc.json"
     with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
@@ -359,14 +373,26 @@ def test_sigterm_with_fs_term_act_land_lands_first(tmp_path):
                   "--log", str(log), "--summary-json", str(summary)], tmp_path, "fc") as fc:
         wait_until_logged(fc, log, 100_000)  # flying, however slow the start
         os.kill(fc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 30
+        while "hold" not in (log / "events.txt").read_text():
+            assert time.monotonic() < deadline and fc.poll() is None, fc.stderr_text()
+            time.sleep(0.05)
+        time.sleep(0.5)  # holding
+        assert fc.poll() is None
+        os.kill(fc.pid, signal.SIGTERM)
         status = fc.wait(60)
         err = fc.stderr_text()
     assert status == 128 + signal.SIGTERM, err
     s = json.loads(summary.read_text())
     texts = [e["text"] for e in s["events"]]
-    assert any(t.startswith("mode mission -> land: SIGTERM: landing before exit") for t in texts), texts
+    assert any(t.startswith("mode mission -> hold: SIGTERM: holding (FS_TERM_ACT 1)") for t in texts), texts
+    assert any(t.startswith("mode hold -> land: SIGTERM") for t in texts), texts
     assert texts[-1] == "mode land -> disarmed: landed" and s["end"] == "signal"
-    assert s["duration_s"] > 16.0  # 8 m at 0.5 m/s
+    land_t = next(e["t"] for e in s["events"] if e["text"].startswith("mode hold -> land"))
+    landed_t = s["events"][-1]["t"]
+    with open(log / "controller.csv", newline="") as f:
+        height = next(float(r["z"]) for r in csv.DictReader(f) if float(r["t"]) >= land_t)
+    assert height > 0.5 and landed_t - land_t > height / 0.7  # no faster than MPC_LAND_SPEED 0.7 m/s
 
 
 # --- ground-station loss --------------------------------------------------------------------------

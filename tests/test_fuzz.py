@@ -21,19 +21,25 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_fuzzing_both_ports_every_bad_packet_is_counted_and_the_flight_is_unchanged(tmp_path):
+    """8 s of the default flight (then its landing) under 1,500 hostile datagrams per second, a
+    stranger's valid disarms, landings and parameter sets among them: every one counted, the mode
+    history and the position RMSE those of the clean flight (lockstep: nothing may change them)."""
     out = tmp_path / "fuzz.json"
     proc = subprocess.run([sys.executable, "tools/fuzz_link.py", "--rate", "1500", "--duration", "8", "--clean",
-                           "--allow-list", "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                           "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     r = json.loads(out.read_text())
-    assert r["ok"] and r["status"] == {"fuzzed": 0, "clean": 0}
+    assert r["ok"] and r["status"] == {"fuzzed": 0, "clean": 0} and r["mission_complete"]
     for target in ("gcs", "sim"):
         assert all(n > 0 for n in r["sent"][target].values()), r["sent"]  # every kind was sent
     gcs, sim = r["accounting"]["gcs"], r["accounting"]["sim"]
     assert gcs["counted"] == gcs["sent_bad"] > 0 and gcs["flood_counted"] == gcs["sent_flood"] > 0
-    assert gcs["ignored"]["not_allowed"] > 0 and gcs["ignored"]["own_sysid"] > 0 and gcs["refused"]["param_refused"] > 0
+    assert gcs["ignored"]["other_gcs"] == r["sent"]["gcs"]["stranger"]  # the second ground station, every time
+    assert gcs["ignored"]["own_sysid"] > 0 and gcs["refused"]["param_refused"] > 0
     assert sim["counted"] == sim["sent"] > 0
-    assert r["rmse_position"]["relative_change"] <= 0.05
+    rmse = r["rmse_position"]
+    assert rmse["fuzzed_fc"] == rmse["clean_fc"] and rmse["fuzzed_sim"] == rmse["clean_sim"]
+    assert rmse["clean_fc"] == pytest.approx(0.0015331, rel=0.02)  # deterministic: the defaults' first 8 s
 
 
 def test_one_bad_datagram_is_one_count_whatever_is_in_it():

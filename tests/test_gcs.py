@@ -350,10 +350,28 @@ def test_own_system_id_and_wrong_targets_are_ignored(h):
     h.send(h.gcs.mav.command_long_encode(7, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     h.send(h.gcs.mav.param_request_list_encode(1, 42))
     assert h.pump(0.3) == []  # no GCS yet: nothing was for us
-    assert h.gs.ignored == {"own_sysid": 1, "not_allowed": 0, "wrong_target": 2}
+    assert h.gs.ignored == {"own_sysid": 1, "not_allowed": 0, "wrong_target": 2, "other_gcs": 0}
     assert h.loop.requests == [] and h.gs.gcs_system is None
     h.hello()
     assert h.gs.gcs_system == GCS_SYS
+
+
+def test_the_admitted_ground_station_keeps_the_port_until_it_is_lost(h):
+    """A stranger on the same address (another system id) is ignored while the admitted ground
+    station is there, its valid commands and parameter sets too; once that one is lost
+    (release(), as FS_GCS_T does) the next one may take over."""
+    h.hello()
+    h.gcs.mav.srcSystem = 77
+    h.send(h.gcs.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0))
+    h.send(h.gcs.mav.command_long_encode(1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0))
+    h.param_set("NDO_DO_EN", 0.0, mavlink.MAV_PARAM_TYPE_INT32)
+    msgs = h.pump(0.3)
+    assert by_type(msgs, "COMMAND_ACK") == [] and by_type(msgs, "PARAM_VALUE") == []
+    assert h.loop.requests == [] and h.params["NDO_DO_EN"] == 1 and h.gs.ignored["other_gcs"] == 3
+    assert h.gs.gcs_system == GCS_SYS
+    h.gs.release()
+    ack, _ = h.command(mavlink.MAV_CMD_NAV_LAND)  # still system 77: now the ground station
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and h.loop.requests == ["land"] and h.gs.gcs_system == 77
 
 
 # --- parameters ----------------------------------------------------------------------------------

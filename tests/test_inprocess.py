@@ -81,12 +81,13 @@ def test_in_process_and_mavlink_lockstep_flights_are_the_same_flight(tmp_path, k
     assert proc.returncode == 0, proc.stderr
     fc, truth = json.loads(fc_json.read_text()), json.loads(sim_json.read_text())
     assert fc["mode_history"] == inproc.mode_history
-    assert fc["steps"] == inproc.steps == 12500 and fc["end"] == inproc.end == "completed"
+    assert fc["scored_steps"] == inproc.steps == 12500  # the mission (its landing leg too); the LAND mode after it is not scored
+    assert fc["steps"] == inproc.loop_summary["steps"] and fc["end"] == inproc.end == "completed"
     assert fc["rmse_position"] == inproc.loop_summary["rmse_position"]
     assert fc["rmse_xi"] == inproc.loop_summary["rmse_xi"]
     assert truth["rmse_position"] == pytest.approx(inproc.rmse_position, rel=1e-6)
     # and the figures themselves (deterministic): pinned to 1 %
-    expected = {"paper": 0.05163, "default": 0.0013281}[kind]
+    expected = {"paper": 0.051631, "default": 0.0012815}[kind]
     assert inproc.rmse_position == pytest.approx(expected, rel=0.01)
     # the rate flown is the rate the controller is told: the translational loop (defaults:
     # TRN_EN 1, TRN_RATE_HZ 250) takes one update per 250 Hz step, over MAVLink too

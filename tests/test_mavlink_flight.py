@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from flightctl.missions import Truncated
 from flightctl.param_decls import default_params
 from flightctl.trajectory import PaperTrajectory
 from sim_bridge.param_decls import default_sim_params
@@ -44,7 +45,8 @@ def run_flightctl(args, timeout=120.0):
 
 @pytest.fixture(scope="module")
 def lockstep_flight(tmp_path_factory):
-    """A 4 s paper flight in lockstep at 250 Hz with logs, shared by several tests."""
+    """The paper's first 4 s in lockstep at 250 Hz, then its landing and disarm (--duration 4),
+    with logs, shared by several tests."""
     tmp = tmp_path_factory.mktemp("lockstep")
     summary = tmp / "fc.json"
     sim_summary = tmp / "sim.json"
@@ -61,11 +63,15 @@ def test_lockstep_flight_matches_the_in_process_runner(lockstep_flight):
     ctrl, sim_params = default_params(), default_sim_params()
     ctrl.load(PAPER)
     sim_params.load(SIM_PAPER)
-    reference = run_flight(ctrl.as_dict(), sim_params.as_dict(), PaperTrajectory(), control_rate_hz=250, duration=4.0)
-    assert fc["steps"] == reference.steps == 1000
+    reference = run_flight(ctrl.as_dict(), sim_params.as_dict(), Truncated(PaperTrajectory(), 4.0), control_rate_hz=250)
+    assert fc["mode_history"] == reference.mode_history == [
+        ["disarmed", "mission", "airborne start: armed in flight by design"],
+        ["mission", "land", "mission complete (duration limit): landing"], ["land", "disarmed", "landed"]]
+    assert fc["scored_steps"] == reference.steps == 1000  # the mission's; the landing is not scored
+    assert fc["steps"] == reference.loop_summary["steps"] and fc["end"] == reference.end == "completed"
     assert fc["state_source"] == "odometry"
-    assert fc["rmse_position"] == pytest.approx(reference.rmse_position, rel=0.01)
-    assert sim["rmse_position"] == pytest.approx(reference.rmse_position, rel=0.01)
+    assert fc["rmse_position"] == reference.loop_summary["rmse_position"]  # the same flight, bit for bit
+    assert sim["rmse_position"] == pytest.approx(reference.rmse_position, rel=1e-6)
     assert fc["loop"]["missed_deadlines"] is None  # lockstep
     assert all(v == 0 for v in fc["dropped_packets"].values())
     assert "position RMSE" in out
@@ -99,7 +105,7 @@ def test_tcp_and_x_frame_fly_too(tmp_path):
                                   "--summary-json", str(summary)])
     assert code == 0, err
     fc = json.loads(summary.read_text())
-    assert fc["steps"] == 750
+    assert fc["scored_steps"] == 750 and fc["end"] == "completed"
     assert fc["rmse_position"] < 0.08 and fc["saturation_fraction"] < 0.01
 
 

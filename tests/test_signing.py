@@ -222,7 +222,7 @@ def test_signed_flight_end_to_end_and_a_readable_key_refused(tmp_path):
             proc.wait()
     assert status == 0, err
     fc, sim = json.loads(fc_json.read_text()), json.loads(sim_json.read_text())
-    assert fc["end"] == "completed" and fc["steps"] == 1000 and fc["rmse_position"] < 0.08
+    assert fc["end"] == "completed" and fc["scored_steps"] == 1000 and fc["rmse_position"] < 0.08
     assert sim["dropped_packets"]["bad_signature"] == 0 and fc["dropped_packets"]["bad_signature"] == 0
     acked = [m for m in got if m.get_type() == "COMMAND_ACK" and m.result == mavlink.MAV_RESULT_ACCEPTED]
     assert acked and all(m.get_signed() for m in got)

@@ -54,6 +54,7 @@ def fly_in_process_loop(delay_s: float) -> dict:
     sim = start_sim(port, "--lockstep", "--duration", "1")
     params = default_params()
     params.load(PAPER)
+    params.update({"FS_STATE_T": 0.2, "FS_LOST_T": 0.5})  # the simulator stops after 1 s: end soon after
     try:
         with MavLink.udp_client("127.0.0.1", port, expected_sysid=1) as link:
             loop = FlightLoop(MavlinkVehicle(link, lockstep=True), params.as_dict(), Truncated(PaperTrajectory(), 1.0),
@@ -66,7 +67,7 @@ def fly_in_process_loop(delay_s: float) -> dict:
 def test_an_injected_compute_delay_shows_up_in_the_reported_latency():
     clean = fly_in_process_loop(0.0)
     delayed = fly_in_process_loop(0.003)
-    assert clean["steps"] == delayed["steps"] == 250
+    assert clean["scored_steps"] == delayed["scored_steps"] == 250
     for key in ("compute_us", "latency_us"):
         assert delayed["loop"][key]["p50"] >= 3000.0 * 0.95  # histogram bins are 3.5 % wide
         assert delayed["loop"][key]["p50"] > clean["loop"][key]["p50"] + 2000.0
@@ -75,20 +76,23 @@ def test_an_injected_compute_delay_shows_up_in_the_reported_latency():
 
 
 def test_real_time_keeps_an_absolute_schedule(tmp_path):
-    """3 s at 1 kHz: every sample is stepped, and the wall time is the simulated time, not
-    simulated time plus the accumulated work of 3000 steps (what sleep(dt) pacing would give)."""
-    fc_json, sim_json = tmp_path / "fc.json", tmp_path / "sim.json"
+    """A hover at 1 m for 3 s, its landing and disarm, at 1 kHz: every sample after the
+    freewheeling start is stepped on a command, and the wall time is the simulated time, not
+    simulated time plus the accumulated work of every step (what sleep(dt) pacing would give)."""
+    fc_json, sim_json, plan = tmp_path / "fc.json", tmp_path / "sim.json", tmp_path / "hover.csv"
+    plan.write_text("t,x,y,z\n0,0,0,1\n3,0,0,1\n")
     proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim",
-                           "--duration", "3", "--gcs", "0", "--quiet", "--params", str(PAPER),
+                           "--mission", str(plan), "--then", "land", "--gcs", "0", "--quiet", "--params", str(PAPER),
                            "--summary-json", str(fc_json), "--", "--summary-json", str(sim_json)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     fc, sim = json.loads(fc_json.read_text()), json.loads(sim_json.read_text())
-    assert sim["commanded_steps"] == 3000 and sim["mode"] == "realtime"
+    assert sim["mode"] == "realtime" and fc["scored_steps"] > 2900
+    assert sim["commanded_steps"] == sim["steps"] - sim["freewheel_samples"]
     assert isinstance(sim["missed_deadlines"], int) and isinstance(fc["loop"]["missed_deadlines"], int)
     assert fc["loop"]["rate_hz"] > 200.0  # it acts on the newest sample; a loaded machine skips some
-    stepping_wall = sim["wall_s"]
-    assert 3.0 <= stepping_wall < 3.0 * 1.1 + 1.0, stepping_wall
+    simulated, stepping_wall = sim["duration_s"], sim["wall_s"]
+    assert simulated <= stepping_wall < simulated * 1.1 + 1.0, (simulated, stepping_wall)
     assert sim["missed_deadlines"] < 0.5 * sim["steps"]  # loose: the figure itself is in tools/bench.py
 
 

@@ -4,7 +4,8 @@ or hang, and the flight must not notice.
 
 Starts ``flightctl --with-sim --lockstep`` on free ports, waits until it flies (ATTITUDE on the
 ground-station port), then sends bad packets at ``--rate`` per second (split between the targets)
-until STOP_MARGIN_S of flight time before the end, while both sides still read and count:
+until the mission's end, while both sides still read and count (the landing and the disarm after
+it, three seconds of flight time at least, leave them time to):
 
 - to flightctl's ground-station port, from the socket that introduced itself there as a ground
   station (system 255) with a HEARTBEAT (sent on, valid, once a second), so every packet reaches
@@ -15,9 +16,11 @@ until STOP_MARGIN_S of flight time before the end, while both sides still read a
 Kinds: ``random`` bytes, ``truncated`` and ``bitflip`` (1 or 3 bits) valid frames, valid frames
 with ``nan_fields`` (NaN, inf, huge: parameter values, command parameters, rotor commands),
 ``wrong_ids`` (our own system id 1, a wrong target system or component, an id the allow list
-refuses with ``--allow-list``), ``unknown_msgid`` frames and a ``param_flood`` of PARAM_REQUEST_LIST.
-None of them may change the flight: each would, if it were wrongly accepted (the wrong-id
-commands are LAND and NDO_DO_EN = 0).
+refuses with ``--allow-list``), ``stranger``s (valid and dangerous: a forced disarm, a disarm,
+AUTO.LAND, LAND, NDO_DO_EN = 0, from a second ground station, system 77, on the ground station's
+own address; to the simulator, full throttle from another address), ``unknown_msgid`` frames and
+a ``param_flood`` of PARAM_REQUEST_LIST.  None of them may change the flight: each would, if it
+were wrongly accepted.
 
 At the end it prints what was sent by kind and target, what each side counted (flightctl's
 summary: the ground-station port's link drops, gate and refusals, and its parameter-list
@@ -25,7 +28,7 @@ requests; sim_bridge's summary: its link drops), checks that the sums match, and
 compares the position RMSE with a clean run of the same flight.  Exit status 0 when every check
 holds.
 
-  python tools/fuzz_link.py --rate 2000 --clean              # the whole paper flight
+  python tools/fuzz_link.py --rate 2000 --clean              # the whole paper flight, declared defaults
   python tools/fuzz_link.py --rate 1000 --duration 5 --json out/fuzz.json
 """
 from __future__ import annotations
@@ -50,10 +53,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from flightctl.link import mavlink  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
 
-KINDS = ("random", "truncated", "bitflip", "nan_fields", "wrong_ids", "unknown_msgid", "param_flood")
+KINDS = ("random", "truncated", "bitflip", "nan_fields", "wrong_ids", "stranger", "unknown_msgid", "param_flood")
 BURST_S = 0.005
-STOP_MARGIN_S = 1.0  # flight time before the end at which fuzzing stops: both sides still read and count
-GCS_SYS, GCS_COMP, OUR_SYS, OTHER_SYS = 255, 190, 1, 42
+RMSE_TOLERANCE = 0.01  # fuzzed vs clean position RMSE (relative): lockstep, so nothing may change it
+GCS_SYS, GCS_COMP, OUR_SYS, OTHER_SYS, STRANGER_SYS = 255, 190, 1, 42, 77
 HUGE = (float("nan"), float("inf"), float("-inf"), 1e30, -1e30)
 
 
@@ -71,6 +74,7 @@ class Packets:
         self.enc = mavlink.MAVLink(None, srcSystem=GCS_SYS, srcComponent=GCS_COMP)
         self.own = mavlink.MAVLink(None, srcSystem=OUR_SYS, srcComponent=1)
         self.other = mavlink.MAVLink(None, srcSystem=refused_sysid or OTHER_SYS, srcComponent=GCS_COMP)
+        self.stranger = mavlink.MAVLink(None, srcSystem=STRANGER_SYS, srcComponent=GCS_COMP)
 
     def _valid(self) -> bytes:
         """A harmless valid frame (for truncation and bit flips)."""
@@ -127,6 +131,23 @@ class Packets:
             if r == 2:  # for another component
                 return e.param_set_encode(1, 99, b"NDO_DO_EN", 0.0, mavlink.MAV_PARAM_TYPE_INT32).pack(e)
             return self.other.command_long_encode(1, 1, *land).pack(self.other)  # not in the allow list
+        if kind == "stranger":  # valid, dangerous, from a second ground station on the same address
+            st = self.stranger
+            if self.target == "sim":  # full throttle from another address: the peer lock drops it
+                return st.hil_actuator_controls_encode(1, [1.0] * 16, 129, 1).pack(st)
+            r = rng.randrange(5)
+            if r == 0:
+                msg = st.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+            elif r == 1:
+                msg = st.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
+            elif r == 2:
+                msg = st.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 6, 0, 0, 0, 0)  # AUTO.LAND
+            elif r == 3:
+                msg = st.param_set_encode(1, 1, b"NDO_DO_EN", 0.0, mavlink.MAV_PARAM_TYPE_INT32)
+            else:
+                msg = st.command_int_encode(1, 1, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_LAND, 0, 0,
+                                            0, 0, 0, 0, 0, 0, 0)
+            return msg.pack(st)
         if kind == "unknown_msgid":
             msg_id = rng.randrange(60000, 2**24)
             while msg_id in mavlink.mavlink_map:
@@ -169,7 +190,7 @@ def run(args, tmp: Path, tag: str, params_file: str, fuzz: bool) -> dict:
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     flying, t_start, t_fuzz, t_end, replies, flight_t = False, time.monotonic(), None, None, 0, 0.0
-    stop_at = (args.duration or PaperTrajectory().duration) - STOP_MARGIN_S
+    stop_at = args.duration or PaperTrajectory().duration  # the mission's end: the landing follows
     next_hb = next_burst = 0.0
     try:
         while proc.poll() is None:
@@ -241,12 +262,14 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=2000.0, help="bad packets per second, all targets together (default 2000)")
     ap.add_argument("--target", choices=("both", "gcs", "sim"), default="both")
     ap.add_argument("--duration", type=float, help="fly only the first S seconds (default: the whole mission)")
-    ap.add_argument("--params", default=str(ROOT / "params" / "paper.params"), help="flightctl parameters")
-    ap.add_argument("--sim-params", default=str(ROOT / "params" / "sim_paper.params"), help="sim_bridge parameters")
+    ap.add_argument("--params", default=str(ROOT / "params" / "default.params"),
+                    help="flightctl parameters (default: the declared defaults, the README's first flight)")
+    ap.add_argument("--sim-params", help="sim_bridge parameters (default: its declared defaults)")
     ap.add_argument("--allow-list", action="store_true",
                     help=f"set GCS_SYSID_ALLOW to the fuzzer's id {GCS_SYS}; wrong_ids then also come from id {OTHER_SYS}")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--clean", action="store_true", help="fly a clean run first and compare the position RMSE (5 %% bound)")
+    ap.add_argument("--clean", action="store_true",
+                    help=f"fly a clean run first and compare the position RMSE ({100 * RMSE_TOLERANCE:g} %% bound)")
     ap.add_argument("--timeout", type=float, default=900.0, help="wall seconds before a flight counts as hung")
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     args = ap.parse_args(argv)
@@ -275,7 +298,10 @@ def main(argv=None) -> int:
         report["rmse_position"] = {"fuzzed_fc": fuzzed["fc"]["rmse_position"], "fuzzed_sim": fuzzed["sim"]["rmse_position"]}
         report["flightctl_end"] = fuzzed["fc"]["end"]
         report["sim_end"] = fuzzed["sim"]["end"]
-        ok = ok and fuzzed["fc"]["end"] == "completed" and fuzzed["sim"]["end"] == "completed"
+        report["mission_complete"] = any(e["text"].startswith("mode mission -> land: mission complete")
+                                         for e in fuzzed["fc"]["events"])
+        # flightctl ends its bundled sim_bridge (SIGTERM: "interrupted") once the flight is over
+        ok = ok and fuzzed["fc"]["end"] == "completed" and report["mission_complete"]
         if clean is not None:
             if clean["status"] != 0:
                 print(f"clean flight failed (status {clean['status']}):\n{clean['stderr']}", file=sys.stderr)
@@ -284,7 +310,7 @@ def main(argv=None) -> int:
                 c, f = clean["fc"]["rmse_position"], fuzzed["fc"]["rmse_position"]
                 report["rmse_position"].update(clean_fc=c, clean_sim=clean["sim"]["rmse_position"],
                                                relative_change=abs(f - c) / c)
-                ok = ok and abs(f - c) <= 0.05 * c
+                ok = ok and abs(f - c) <= RMSE_TOLERANCE * c
         print_report(report)
     report["ok"] = ok
     if args.json:
