@@ -42,7 +42,7 @@ from flightctl.guards import SampleGuard, guarded_step, hover_commands
 from flightctl.land_detector import LandDetector
 from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
-from flightctl.missions import (ENDS_ON_GROUND_M, TAKEOFF_TIME_S, HoldHere, LandHere, Shifted, Truncated,
+from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_s, Shifted, Truncated,
                                 resolve_at_start, takeoff_trajectory)
 from flightctl.modes import (SCORED, Facts, Mode, ModeMachine, is_airborne_start, level_and_still,
                              parameter_problems)
@@ -190,8 +190,8 @@ class FlightLoop:
             if old is Mode.HOLD:  # resume where the mission was when the hold began
                 self._mission_trajectory = Shifted(self._mission_trajectory, t - self._hold_start)
             elif new is Mode.TAKEOFF:
-                self._mission_trajectory = takeoff_trajectory(self.mission, here, t)
-                self._takeoff_end = t + TAKEOFF_TIME_S
+                self._mission_trajectory, climb_s = takeoff_trajectory(self.mission, here, t)
+                self._takeoff_end = t + climb_s
             elif old is Mode.DISARMED:  # an airborne start
                 self._mission_trajectory = self.mission
             self.trajectory = self._mission_trajectory
@@ -204,7 +204,8 @@ class FlightLoop:
             # descend where the landing began, on through the ground until the land detector
             # says landed (the reference below the ground winds the thrust down, as PX4's
             # velocity setpoint does)
-            self.trajectory = LandHere(here, t, float(self.params["MPC_LAND_SPEED"]), yaw=yaw)
+            self.trajectory = LandHere(here, t, float(self.params["MPC_LAND_SPEED"]), yaw=yaw,
+                                       ramp_s=land_ramp_s(self.params))
             if old is Mode.FAILSAFE and self.controller is not None:
                 self.controller.reset()  # its observer is stale after the gap
         elif new is Mode.FAILSAFE:

@@ -12,6 +12,7 @@ from flightctl.control.types import Reference
 from flightctl.trajectory import Hover, Step, Waypoints
 
 TAKEOFF_TIME_S = 8.0        # ground start: climb to the mission's first point in this time
+OWN_TAKEOFF_M = 0.5         # a mission whose first point is at most this far above the vehicle takes off itself
 ENDS_ON_GROUND_M = 0.05     # a mission whose last point is this low (m, up from home) ends in a landing
 ZERO3 = (0.0, 0.0, 0.0)
 
@@ -71,20 +72,36 @@ class Shifted:
 
 
 class LandHere:
-    """Land where the vehicle is: hold x, y and descend at ``descent_rate`` (MPC_LAND_SPEED) from loop time t0, on
-    through the ground: the reference keeps sinking until the land detector says landed (the
-    growing error winds the thrust down, as PX4's landing velocity setpoint does).  No end of its
-    own (``duration`` is infinite): the landing ends when the vehicle is landed."""
+    """Land where the vehicle is: hold x, y and descend at ``descent_rate`` (MPC_LAND_SPEED) from
+    loop time t0, on through the ground: the reference keeps sinking until the land detector says
+    landed (the growing error winds the thrust down, as PX4's landing velocity setpoint does).
+    The descent starts smoothly: its speed blends from 0 to the rate over ``ramp_s`` (a cubic
+    smooth step, peak acceleration 1.5 rate / ramp_s), so a hover does not drop its thrust to
+    zero at the first step.  No end of its own (``duration`` is infinite)."""
 
     duration = math.inf
 
-    def __init__(self, position, t0: float, descent_rate: float, yaw: float = 0.0):
+    def __init__(self, position, t0: float, descent_rate: float, yaw: float = 0.0, ramp_s: float = 1.0):
         self.position, self.t0, self.rate, self.yaw = tuple(position), t0, descent_rate, yaw
+        self.ramp_s = max(float(ramp_s), 1e-6)
 
     def sample(self, t: float):
-        elapsed = max(t - self.t0, 0.0)
-        return Reference((self.position[0], self.position[1], self.position[2] - self.rate * elapsed),
-                         (0.0, 0.0, -self.rate), ZERO3, ZERO3, ZERO3, self.yaw, 0.0, 0.0)
+        elapsed, ramp, rate = max(t - self.t0, 0.0), self.ramp_s, self.rate
+        if elapsed < ramp:
+            tau = elapsed / ramp
+            sunk = rate * ramp * (tau ** 3 - 0.5 * tau ** 4)
+            speed = rate * (3.0 * tau * tau - 2.0 * tau ** 3)
+            accel = rate * (6.0 * tau - 6.0 * tau * tau) / ramp
+        else:
+            sunk, speed, accel = rate * (elapsed - 0.5 * ramp), rate, 0.0
+        x, y, z = self.position
+        return Reference((x, y, z - sunk), (0.0, 0.0, -speed), (0.0, 0.0, -accel), ZERO3, ZERO3, self.yaw, 0.0, 0.0)
+
+
+def land_ramp_s(params) -> float:
+    """The landing's speed-up time: MPC_LAND_SPEED reached at MPC_ACC_DOWN_MAX / 2 at most
+    (half the mission envelope's downward acceleration), and never faster than in 1 s."""
+    return max(1.5 * float(params["MPC_LAND_SPEED"]) / (0.5 * float(params["MPC_ACC_DOWN_MAX"])), 1.0)
 
 
 class HoldHere:
@@ -108,11 +125,21 @@ def resolve_at_start(mission, position):
     return mission
 
 
+def takeoff_time(mission, ground_position) -> float:
+    """How long the climb to the mission's first point takes from ``ground_position``: 0 when
+    that point is on the ground (at most OWN_TAKEOFF_M above the vehicle: the mission climbs
+    itself, as a CSV that starts at 0 m does; a climb 'to the ground' would hold the vehicle
+    pressed on it with hover thrust, where nothing can follow the controller)."""
+    first = mission.sample(0.0).position
+    return 0.0 if first[2] - ground_position[2] <= OWN_TAKEOFF_M else TAKEOFF_TIME_S
+
+
 def takeoff_trajectory(mission, ground_position, t_start: float):
-    """The climb from ``ground_position`` to the mission, then the mission, from loop time
-    ``t_start``; a Truncated (--duration) limit counts the takeoff too."""
+    """(The climb from ``ground_position`` to the mission, then the mission, from loop time
+    ``t_start``; the climb's duration).  A Truncated (--duration) limit counts the takeoff too."""
+    inner = mission.mission if isinstance(mission, Truncated) else mission
+    climb_s = takeoff_time(inner, ground_position)
+    flight = TakeoffThen(inner, ground_position, climb_s) if climb_s else inner
     if isinstance(mission, Truncated):
-        flight = Truncated(TakeoffThen(mission.mission, ground_position), mission.duration)
-    else:
-        flight = TakeoffThen(mission, ground_position)
-    return Shifted(flight, t_start) if t_start else flight
+        flight = Truncated(flight, mission.duration)
+    return (Shifted(flight, t_start) if t_start else flight), climb_s

@@ -145,21 +145,23 @@ def command(h, sysid, cmd=mavlink.MAV_CMD_NAV_LAND):
     h.pump(0.1)
 
 
-@pytest.mark.parametrize("allow, accepted, refused", [(0, (255, 245), (1,)), (255, (255,), (245, 1, 42))])
-def test_commands_only_from_allowed_system_ids(allow, accepted, refused):
+@pytest.mark.parametrize("allow, refused, other", [(0, (1,), (245, 42)), (255, (245, 1, 42), ())])
+def test_commands_only_from_allowed_system_ids(allow, refused, other):
+    """GCS_SYSID_ALLOW 0 admits any id but ours, the first to speak keeps the port (a second
+    ground station on its address is ``other_gcs``); 255 admits only 255."""
     h = Harness()
     try:
         h.params.set("GCS_SYSID_ALLOW", allow)
         h.hello()  # as 255
-        for sysid in accepted + refused:
+        for sysid in (255,) + refused + other:
             command(h, sysid)
-        assert h.loop.requests == ["land"] * len(accepted)
+        assert h.loop.requests == ["land"]
         assert h.gs.ignored["not_allowed"] == sum(1 for s in refused if s != 1)
-        assert h.gs.ignored["own_sysid"] == refused.count(1)
+        assert h.gs.ignored["own_sysid"] == refused.count(1) and h.gs.ignored["other_gcs"] == len(other)
         h.gcs.mav.srcSystem = 245
         h.param_set("GDN_KP_XY", 7.0)
         h.pump(0.2)
-        assert (h.params["GDN_KP_XY"] == 7.0) == (245 in accepted)  # parameter writes the same
+        assert h.params["GDN_KP_XY"] != 7.0  # parameter writes the same
     finally:
         h.close()
 

@@ -1,0 +1,120 @@
+"""How a flight ends (README "How a flight ends"): a mission that ends in the air holds at its
+last point (--then hold, PX4's way) or lands (--then land); a --duration limit lands; the vehicle
+is disarmed only once the land detector says landed.  No rotor command is zero while the
+vehicle is in the air, on any of these paths.  Flown in process (the flight loop flightctl
+flies, on sim_bridge's simulation) and, for the command line, over MAVLink lockstep."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from flightctl.missions import Truncated
+from flightctl.param_decls import default_params
+from flightctl.trajectory import Hover, PaperTrajectory, Step, load_qgc_plan, load_waypoint_csv
+from sim_bridge.harness.runner import run_flight
+from sim_bridge.param_decls import default_sim_params
+
+from ports import free_port
+
+pytestmark = pytest.mark.closed_loop
+
+ROOT = Path(__file__).resolve().parent.parent
+RATE_HZ = 250.0
+IN_AIR_M = 0.05  # true height above the ground beyond which the vehicle is flying
+
+TAKEOFF_AND_HOLD_CSV = "t,x,y,z\n0,0,0,0\n8,0,0,2.5\n40,0,0,2.5\n"  # audit: flew to 10 m before
+PLAN_WITHOUT_LAND = {
+    "fileType": "Plan", "version": 1,
+    "mission": {"plannedHomePosition": [47.397742, 8.545594, 488.0], "items": [
+        {"type": "SimpleItem", "command": 22, "frame": 3, "params": [0, 0, 0, None, None, None, 2.0]},
+        {"type": "SimpleItem", "command": 16, "frame": 3, "params": [0, 0, 0, None, 47.397760, 8.545594, 2.0]},
+    ]},
+}
+
+
+class InAir:
+    """Step observer: the steps flown in the air with every rotor command zero (the declared
+    default sensors are perfect: the measured height is the true one), the peak and last height."""
+
+    def __init__(self):
+        self.zero_in_air = []
+        self.peak_z = self.last_z = 0.0
+
+    def write_step(self, t, sample, out, controller, commands, latency_us, mode):
+        z = self.last_z = sample.measurement.position[2]
+        self.peak_z = max(self.peak_z, z)
+        if z > IN_AIR_M and max(commands) <= 0.0:
+            self.zero_in_air.append((t, str(mode), z))
+
+
+def fly(mission, start, then, duration=None):
+    watch = InAir()
+    result = run_flight(default_params().as_dict(), default_sim_params().as_dict(), mission,
+                        control_rate_hz=RATE_HZ, start=start, then=then, duration=duration, observers=[watch])
+    return result, watch
+
+
+def missions(tmp_path):
+    csv = tmp_path / "takeoff_and_hold.csv"
+    csv.write_text(TAKEOFF_AND_HOLD_CSV)
+    plan = tmp_path / "no_land.plan"
+    plan.write_text(json.dumps(PLAN_WITHOUT_LAND))
+    return {"hover": (Hover((0.0, 0.0, 2.0), 6.0), "air"),
+            "step": (Step((0.0, 0.0, 2.0), (1.0, 0.0, 2.0), 1.0, 6.0), "air"),
+            "csv": (load_waypoint_csv(csv), "ground"),
+            "plan": (load_qgc_plan(plan), "ground"),
+            "duration 5": (Truncated(PaperTrajectory(), 5.0), "air")}
+
+
+@pytest.mark.parametrize("kind", ["hover", "step", "csv", "plan", "duration 5"])
+@pytest.mark.parametrize("then", ["hold", "land"])
+def test_a_mission_ends_in_hold_or_landed_then_disarmed_never_with_zero_commands_in_the_air(tmp_path, kind, then):
+    mission, start = missions(tmp_path)[kind]
+    lands = then == "land" or kind == "duration 5"  # a --duration limit always lands
+    # a hold never ends by itself: fly 5 s of it; a landing flies until the vehicle is disarmed
+    result, watch = fly(mission, start, then, duration=None if lands else mission.duration + 17.0)
+    modes = [new for _, new, _ in result.mode_history]
+    assert watch.zero_in_air == [], watch.zero_in_air[:3]
+    assert result.loop_summary["limit_problems"] == [] and result.saturation_fraction < 0.01
+    if lands:
+        assert modes[-2:] == ["land", "disarmed"] and result.mode_history[-1][2] == "landed"
+        assert result.end == "completed" and watch.last_z <= IN_AIR_M
+    else:
+        assert modes[-1] == "hold" and "mission complete: holding at its last point" in result.mode_history[-1][2]
+        assert watch.last_z > 1.0  # still up there, holding
+        last = mission.sample(mission.duration).position
+        assert abs(watch.last_z - last[2]) < 0.05
+
+
+def test_the_takeoff_and_hold_csv_peaks_at_its_2_5_m(tmp_path):
+    """The audit's CSV (take off to 2.5 m in 8 s, hold until 40 s) from the ground: the
+    reference never leaves [0, 2.5] m and the vehicle peaks at 2.5 m (+5 cm at most)."""
+    csv = tmp_path / "takeoff_and_hold.csv"
+    csv.write_text(TAKEOFF_AND_HOLD_CSV)
+    mission = load_waypoint_csv(csv)
+    references = [mission.sample(k * 0.01).position[2] for k in range(4001)]
+    assert min(references) >= 0.0 and max(references) == pytest.approx(2.5, abs=1e-9)
+    result, watch = fly(mission, "ground", "land")
+    assert 2.5 <= watch.peak_z <= 2.55, watch.peak_z
+    assert [new for _, new, _ in result.mode_history] == ["ground", "takeoff", "mission", "land", "disarmed"]
+    assert result.rmse_position == pytest.approx(0.0013625, rel=0.02)  # deterministic (declared defaults)
+
+
+@pytest.mark.e2e
+def test_the_command_line_lands_a_duration_flight_and_a_then_land_csv(tmp_path):
+    """Over MAVLink lockstep: --duration 5 of the paper's flight and the takeoff-and-hold CSV
+    with --then land both end landed and disarmed, exit status 0."""
+    csv = tmp_path / "takeoff_and_hold.csv"
+    csv.write_text(TAKEOFF_AND_HOLD_CSV)
+    for args in (["--duration", "5"], ["--mission", str(csv), "--then", "land"]):
+        out = tmp_path / "fc.json"
+        proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim",
+                               "--lockstep", "--quiet", "--gcs", "0", *args, "--summary-json", str(out)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        s = json.loads(out.read_text())
+        assert [m[1] for m in s["mode_history"]][-2:] == ["land", "disarmed"] and s["end"] == "completed"
