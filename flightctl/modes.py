@@ -4,7 +4,7 @@ defined action for each input's loss).  Pure: no I/O, no clock; the loop hands i
 Modes (``Mode``; each has PX4's custom mode, so ground stations name it, see :func:`px4_mode`):
 
     DISARMED  motors off                                           (PX4 AUTO.LOITER, disarmed)
-    GROUND    armed on the ground, motors idle, waiting for takeoff (AUTO.READY)
+    GROUND    armed on the ground, motors idle, waiting for takeoff (AUTO.LOITER: QGroundControl's Hold)
     TAKEOFF   climbing from the ground to the mission's first point (AUTO.TAKEOFF)
     MISSION   flying the mission                                   (AUTO.MISSION)
     HOLD      hovering: where the hold began, or at the mission's last point when it ended
@@ -19,7 +19,8 @@ sends it as STATUSTEXT and carries out the new mode's effects):
 
     DISARMED --arm (checks pass: fresh state, landed, parameters, level and still)--> GROUND
     DISARMED --first sample clearly in the air (by design)----------------------------> MISSION
-    GROUND   --takeoff / mission start--> TAKEOFF --climb done--> MISSION
+    GROUND   --takeoff / mission start, after COM_SPOOLUP_TIME armed--> TAKEOFF --climb done--> MISSION
+             (a mission that starts on the ground climbs itself: TAKEOFF lasts one step)
     GROUND   --no takeoff for COM_DISARM_PRFLT--------------------------------------> DISARMED
     TAKEOFF, MISSION --hold / GCS lost (FS_GCS_ACT 1)--> HOLD --mission start--> TAKEOFF or MISSION
     MISSION  --mission ended: on the ground, after a --duration limit or ``then`` land--> LAND
@@ -53,7 +54,7 @@ AIRBORNE_START_MPS = 0.5
 
 # PX4's custom modes (px4_custom_mode.h): main mode AUTO with its sub modes
 PX4_MAIN_AUTO = 4
-PX4_AUTO_READY, PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_MISSION, PX4_AUTO_LAND = 1, 2, 3, 4, 6
+PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_MISSION, PX4_AUTO_LAND = 2, 3, 4, 6
 
 
 class Mode(Enum):
@@ -72,7 +73,7 @@ class Mode(Enum):
 ARMED = frozenset({Mode.GROUND, Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND, Mode.FAILSAFE})
 FLYING = frozenset({Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND})  # closed loop on the controller
 SCORED = frozenset({Mode.TAKEOFF, Mode.MISSION})  # the planned flight, which the summary's RMSE scores
-PX4_SUB_MODE = {Mode.DISARMED: PX4_AUTO_LOITER, Mode.GROUND: PX4_AUTO_READY, Mode.TAKEOFF: PX4_AUTO_TAKEOFF,
+PX4_SUB_MODE = {Mode.DISARMED: PX4_AUTO_LOITER, Mode.GROUND: PX4_AUTO_LOITER, Mode.TAKEOFF: PX4_AUTO_TAKEOFF,
                 Mode.MISSION: PX4_AUTO_MISSION, Mode.HOLD: PX4_AUTO_LOITER, Mode.LAND: PX4_AUTO_LAND,
                 Mode.FAILSAFE: PX4_AUTO_LAND}
 STATE_ACT_HOLD_DESCEND, STATE_ACT_DESCEND = 0, 1

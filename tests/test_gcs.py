@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import pytest
 from pymavlink import mavutil
 
-from flightctl import frames
+from flightctl import frames, messages
 from flightctl.control.types import (AttitudeReference, ControllerStatus, ControlOutput, LearningLoopStatus,
                                      Measurement, Reference)
 from flightctl.gcs import GroundStation, landed_state, pwm_us
@@ -247,6 +247,31 @@ def test_disarmed_servo_outputs_and_landed_states(h):
     assert landed_state(True, False, Mode.HOLD) == mavlink.MAV_LANDED_STATE_IN_AIR
     assert landed_state(False, False, Mode.DISARMED) == mavlink.MAV_LANDED_STATE_ON_GROUND
     assert (pwm_us(0.0), pwm_us(0.25), pwm_us(1.5), pwm_us(float("nan"))) == (1000, 1250, 2000, 1000)
+
+
+PX4_NAMES = {Mode.DISARMED: "LOITER", Mode.GROUND: "LOITER", Mode.TAKEOFF: "TAKEOFF", Mode.MISSION: "MISSION",
+             Mode.HOLD: "LOITER", Mode.LAND: "LAND", Mode.FAILSAFE: "LAND"}  # QGroundControl: Hold, Mission, Land
+
+
+@pytest.mark.parametrize("mode", list(Mode))
+def test_pymavlink_names_every_mode_as_px4s(mode):
+    """pymavlink's PX4 mode names (mavutil.mode_string_v10, which reads PX4's custom_mode as
+    QGroundControl and MAVSDK do) of the HEARTBEAT each mode sends."""
+    mav = mavlink.MAVLink(None)
+    hb = mav.heartbeat_encode(*messages.heartbeat_fields(mode, mode is not Mode.DISARMED))
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and mavutil.mode_string_v10(hb) == PX4_NAMES[mode]
+
+
+@pytest.mark.parametrize("name, wanted", [("LOITER", "hold"), ("MISSION", "mission_start"), ("LAND", "land"),
+                                           ("TAKEOFF", "takeoff")])
+def test_do_set_mode_with_pymavlinks_px4_mode_map(h, name, wanted):
+    """MAV_CMD_DO_SET_MODE as pymavlink's set_mode sends it for PX4 (mavutil.px4_map)."""
+    h.hello()
+    base, main, sub = mavutil.px4_map[name]
+    ack, _ = h.command(mavlink.MAV_CMD_DO_SET_MODE, base, main, sub)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and h.loop.requests == [wanted]
+    ack, _ = h.command(mavlink.MAV_CMD_DO_SET_MODE, *mavutil.px4_map["POSCTL"])  # a mode we do not fly
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED and h.loop.requests == [wanted]
 
 
 # --- message rates and requests ------------------------------------------------------------------
