@@ -476,6 +476,34 @@ def test_param_set_int_sixteen_chars_and_armed(h):
     assert h.gs.param_changes == [(NAME16, 2.5), ("NDO_NN_EN", 0)]
 
 
+REBOOT_REQUIRED = [p.name for p in DECLARATIONS if p.reboot_required and p.name != "LOOP_RATE_HZ"]
+
+
+def _other_value(p):
+    """A legal value of ``p`` other than its default."""
+    if p.mav_type == mavlink.MAV_PARAM_TYPE_REAL32:
+        return float(p.default * 1.5)
+    return int(p.default + 1 if p.default + 1 <= p.max else p.default - 1)
+
+
+@pytest.mark.parametrize("name", REBOOT_REQUIRED)
+def test_a_reboot_required_parameter_is_refused_armed_and_taken_disarmed(h, name):
+    """Armed: refused, the old value echoed and a STATUSTEXT naming it (no change reaches the
+    loop); disarmed: taken (the loop then rebuilds its controller: tests/test_guards.py)."""
+    p = next(d for d in DECLARATIONS if d.name == name)
+    value = _other_value(p)
+    h.hello()
+    h.loop.fly()
+    h.param_set(name, value, p.mav_type)
+    assert h.wait("PARAM_VALUE", lambda m: m.param_id == name).param_value == pytest.approx(p.default)
+    text = h.wait("STATUSTEXT").text
+    assert name in text and "armed" in text and h.gs.param_changes == []
+    h.loop.modes.mode = Mode.DISARMED
+    h.param_set(name, value, p.mav_type)
+    assert h.wait("PARAM_VALUE", lambda m: m.param_id == name).param_value == pytest.approx(value)
+    assert h.gs.param_changes == [(name, value)]
+
+
 def test_long_statustext_is_chunked(h):
     h.hello()
     h.loop.answers["land"] = (False, "x" * 120)

@@ -416,3 +416,39 @@ def test_hold_stops_the_mission_where_it_is_and_resume_continues_it_from_there()
     assert summary["scored_steps"] == 300 and summary["steps"] == 450  # the hold and the landing are not scored
     assert any("mission -> hold" in text for _, text in gcs.texts)
     assert summary["rmse_position"] < 0.1
+
+
+def test_reboot_required_changes_while_disarmed_rebuild_the_controller_and_the_flight_goes_on():
+    """A ground station sets the network sizes and seeds (and the frame) while the vehicle waits
+    disarmed on the ground: no exception leaves the loop (the audit's crash), the controller is
+    rebuilt with them (an event says so), then it arms and flies with the new network."""
+    from sim_bridge.physics.plant import trim_state
+    changes = {"NN_HIDDEN": 30, "NN_SEED": 7, "TRN_HIDDEN": 12, "TRN_SEED": 9}
+    seen = {}
+
+    def hook(loop, s):
+        k = s.time_usec // PERIOD_US
+        if k == 10:
+            assert loop.modes.mode is Mode.DISARMED
+            seen["before"] = loop.controller
+            loop.apply_param_changes({**loop.params, **changes})
+            seen["after"] = loop.controller
+        if k == 20:
+            assert loop.request("arm") == (True, "armed")
+            assert loop.request("takeoff") == (True, "taking off after the spool-up")
+    vehicle = FakeVehicle(trim_state((0.0, 0.0, 0.0), (0, 0, 0), (0, 0, 0)), n_samples=800)
+    gcs = FakeGcs()
+    loop = FlightLoop(MavlinkVehicle(vehicle, lockstep=True), paper_params(), Hover((0.0, 0.0, 1.0), 60.0),
+                      LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True, auto_arm=False), gcs=gcs)
+    original = loop._act
+
+    def act(sample, received_ns):
+        hook(loop, sample)
+        original(sample, received_ns)
+    loop._act = act
+    summary = loop.run()
+    assert seen["after"] is not seen["before"] and seen["after"] is loop.controller
+    assert loop.controller.inner.weights.shape[0] == 30 and loop.controller.params["NN_SEED"] == 7
+    assert any(text.startswith("controller rebuilt with the new parameters") for _, text in gcs.texts)
+    assert [new for _, new, _ in loop.modes.history][:2] == [Mode.GROUND, Mode.TAKEOFF]
+    assert summary["end"] == "link_closed" and summary["numeric_resets"] == 0
