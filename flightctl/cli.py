@@ -41,7 +41,7 @@ START_RELATIVE = ("hover", "step")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="flightctl", description=__doc__.split("\n\n")[1],
+    ap = cli_args.ArgumentParser(prog="flightctl", description=__doc__.split("\n\n")[1],
                                  epilog=__doc__.split("\n\n", 2)[2] + "\nsubcommands:\n" + "".join(
                                      f"  flightctl {k:<9} {v}\n" for k, v in SUBCOMMANDS.items()),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -201,6 +201,8 @@ def prepare_flight(args):
         cli_args.check_output_dir("--log", args.log, fresh=True)
     if args.sim_params and not args.with_sim:
         raise UsageError("--sim-params needs --with-sim (it is the bundled sim_bridge's file)")
+    if args.sim_params:  # sim_bridge checks its values when it starts (flightctl does not read them)
+        cli_args.check_input_file("--sim-params", args.sim_params)
     params = default_params()
     if args.params:
         cli_args.check_input_file("--params", args.params)

@@ -17,6 +17,14 @@ class UsageError(ValueError):
     """A bad input found after parsing (exit status 2, one line)."""
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error: ``PROG: error: MESSAGE (PROG --help)``, exit status 2
+    (argparse's own prints the whole usage first, which buries the line that matters)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def port(text: str) -> int:
     """A UDP/TCP port, 1-65535."""
     value = _int(text, "a port")
@@ -71,6 +79,15 @@ def host_port(text: str) -> tuple[str, int]:
     return host, port(port_text)
 
 
+def scheduler_address(text: str) -> str:
+    """A Dask scheduler address, tcp://HOST:PORT (or tls://)."""
+    scheme, sep, rest = text.partition("://")
+    if not sep or scheme not in ("tcp", "tls"):
+        raise argparse.ArgumentTypeError(f"expected tcp://HOST:PORT, got {text!r}")
+    host_port(rest)  # raises with the reason
+    return text
+
+
 def _int(text: str, what: str) -> int:
     try:
         return int(text, 10)
@@ -90,14 +107,27 @@ def _float(text: str) -> float:
 
 # --- output paths, checked before any work ------------------------------------------------------
 
-def check_output_file(option: str, path) -> Path:
-    """A file we will write: its directory exists and is writable, and it is not a directory."""
+def _nearest_existing(p: Path) -> Path:
+    for ancestor in (p, *p.parents):
+        if ancestor.exists():
+            return ancestor
+    return Path(".")
+
+
+def check_output_file(option: str, path, make_parents: bool = False) -> Path:
+    """A file we will write: not a directory, its directory exists (or, with ``make_parents``,
+    can be made: the nearest existing ancestor is a writable directory) and is writable."""
     p = Path(path)
     if p.is_dir():
         raise UsageError(f"{option} {path}: is a directory, expected a file")
     parent = p.parent if str(p.parent) else Path(".")
+    if make_parents and not parent.exists():
+        base = _nearest_existing(parent)
+        if not base.is_dir() or not os.access(base, os.W_OK):
+            raise UsageError(f"{option} {path}: cannot create directory {parent} ({base} is not a writable directory)")
+        return p
     if not parent.is_dir():
-        raise UsageError(f"{option} {path}: directory {parent} does not exist")
+        raise UsageError(f"{option} {path}: {parent} " + ("is not a directory" if parent.exists() else "does not exist"))
     if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise UsageError(f"{option} {path}: not writable")
     return p
@@ -116,9 +146,9 @@ def check_output_dir(option: str, path, fresh: bool = False) -> Path:
         if not os.access(p, os.W_OK):
             raise UsageError(f"{option} {path}: not writable")
     else:
-        parent = p.parent if str(p.parent) else Path(".")
-        if not parent.is_dir() or not os.access(parent, os.W_OK):
-            raise UsageError(f"{option} {path}: cannot be created in {parent}")
+        base = _nearest_existing(p)
+        if not base.is_dir() or not os.access(base, os.W_OK):
+            raise UsageError(f"{option} {path}: cannot be created ({base} is not a writable directory)")
     return p
 
 
@@ -131,6 +161,24 @@ def check_input_file(option: str, path) -> Path:
     if not os.access(p, os.R_OK):
         raise UsageError(f"{option} {path}: not readable")
     return p
+
+
+def check_paths(ap, inputs=(), output_files=(), output_dirs=()) -> None:
+    """Every path option checked before any work: ``(option, path)`` pairs (None: not given).
+    Output files may be in directories still to be made.  A bad one ends the program through
+    ``ap.error`` (one line, exit status 2)."""
+    try:
+        for option, path in inputs:
+            if path is not None:
+                check_input_file(option, path)
+        for option, path in output_files:
+            if path is not None:
+                check_output_file(option, path, make_parents=True)
+        for option, path in output_dirs:
+            if path is not None:
+                check_output_dir(option, path)
+    except UsageError as exc:
+        ap.error(str(exc))
 
 
 def write_text_atomically(path, text: str) -> None:

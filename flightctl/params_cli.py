@@ -25,7 +25,7 @@ from flightctl.params import ParamError, ParamSet, format_value, markdown_table
 
 
 def _parser(prog: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
+    ap = cli_args.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params", metavar="FILE", help="start from this file instead of the declared defaults")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -69,6 +69,14 @@ def main(argv, prog: str, factory, compid: int = 1, preflight=None) -> int:
     ``check`` runs after the per-value ones (flightctl's arming checks)."""
     args = _parser(prog).parse_args(argv)
     params: ParamSet = factory()
+    try:
+        if args.params:
+            cli_args.check_input_file("--params", args.params)
+        if args.command in ("check", "diff"):
+            cli_args.check_input_file(args.command, args.file)
+    except cli_args.UsageError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
     try:
         params.load(args.params, compid=compid) if args.params else None
     except (ParamError, OSError) as exc:

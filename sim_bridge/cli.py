@@ -77,7 +77,7 @@ def home_from(args, environ=None) -> Home:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = cli_args.ArgumentParser(
         prog=PROG,
         description="Quadrotor vehicle emulator speaking PX4's simulator MAVLink protocol: sends "
                     "HIL_SENSOR, HIL_STATE_QUATERNION, ODOMETRY, HIL_GPS and HEARTBEAT, takes "

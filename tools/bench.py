@@ -44,6 +44,7 @@ from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from sim_bridge.param_decls import default_sim_params  # noqa: E402
 from sim_bridge.harness.runner import run_flight  # noqa: E402
 from sim_bridge.simulation import Simulation, trim_on_reference  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 PAPER = ROOT / "params" / "paper.params"
 SIM_PAPER = ROOT / "params" / "sim_paper.params"
@@ -206,11 +207,12 @@ def bench_echo_floor(count: int = 3000, spin: bool = False) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    ap.add_argument("--realtime-seconds", type=float, default=10.0, help="length of the real-time flight (default 10)")
+    ap.add_argument("--realtime-seconds", type=cli_args.positive, default=10.0, help="length of the real-time flight (default 10)")
     args = ap.parse_args(argv)
+    cli_args.check_paths(ap, output_files=[("--json", args.json)])
     import pymavlink
     ctrl, sim_params = load_params()
     results = {"params": {"controller": str(PAPER.relative_to(ROOT)), "simulator": str(SIM_PAPER.relative_to(ROOT))}}
@@ -253,7 +255,7 @@ def main(argv=None) -> int:
     print_table(results)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        cli_args.write_text_atomically(args.json, json.dumps(results, indent=2))
     return 0
 
 

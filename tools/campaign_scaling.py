@@ -41,6 +41,8 @@ import sys
 import time
 from pathlib import Path
 
+from flightctl import cli_args
+
 ROOT = Path(__file__).resolve().parent.parent
 TABLES = ("flights.csv", "summary.csv")
 
@@ -268,13 +270,13 @@ def resume_check(args, reference: Path, how: str) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
+    ap = cli_args.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spec", type=Path, default=ROOT / "campaigns/envelope.toml",
                     help="campaign spec (default campaigns/envelope.toml)")
     ap.add_argument("--root", type=Path, default=ROOT / "out/campaigns/scaling",
                     help="where each run writes its own directory (default out/campaigns/scaling)")
-    ap.add_argument("--samples", type=int, metavar="N", help="fly N samples instead of the spec's "
+    ap.add_argument("--samples", type=cli_args.positive_count, metavar="N", help="fly N samples instead of the spec's "
                     "(a rehearsal at small scale)")
     ap.add_argument("--workers-list", default="1,2", metavar="N,M",
                     help="LocalCluster sizes to time, the first is the reference (default 1,2)")
@@ -286,11 +288,15 @@ def main(argv=None) -> int:
                     help="also stop a run halfway with SIGINT / SIGKILL and resume it")
     ap.add_argument("--figures", action="store_true", help="draw the figures in the check runs too "
                     "(they re-fly the worst flights; the timed runs always draw them)")
-    ap.add_argument("--min-ratio", type=float, metavar="R",
+    ap.add_argument("--min-ratio", type=cli_args.positive, metavar="R",
                     help="fail when a larger cluster is less than R times faster than the first")
     ap.add_argument("--quiet", action="store_true", help="hide the campaigns' tables")
     args = ap.parse_args(argv)
-    args.workers_list = [int(x) for x in args.workers_list.split(",")]
+    cli_args.check_paths(ap, inputs=[("--spec", args.spec)], output_dirs=[("--root", args.root)])
+    try:
+        args.workers_list = [cli_args.positive_count(x) for x in args.workers_list.split(",")]
+    except Exception as exc:  # argparse.ArgumentTypeError
+        ap.error(f"argument --workers-list: {exc}")
     args.root.mkdir(parents=True, exist_ok=True)
     print(f"{args.spec}{f' with --samples {args.samples}' if args.samples else ''}, {os.cpu_count()} cores, "
           f"results under {args.root}")

@@ -6,10 +6,11 @@ recvfrom (as flightctl does with LOOP_SPIN_US).  Exits after --count answers or 
 of silence."""
 from __future__ import annotations
 
-import argparse
 import os
 import socket
 import time
+
+from flightctl import cli_args
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
@@ -21,10 +22,10 @@ class _Sink:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--port", type=int, required=True)
-    ap.add_argument("--count", type=int, default=10000)
-    ap.add_argument("--timeout", type=float, default=5.0)
+    ap = cli_args.ArgumentParser(description=__doc__)
+    ap.add_argument("--port", type=cli_args.port, required=True)
+    ap.add_argument("--count", type=cli_args.positive_count, default=10000)
+    ap.add_argument("--timeout", type=cli_args.positive, default=5.0)
     ap.add_argument("--spin", action="store_true", help="busy-poll instead of sleeping in recvfrom")
     args = ap.parse_args()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

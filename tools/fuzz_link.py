@@ -52,6 +52,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from flightctl.link import mavlink  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 KINDS = ("random", "truncated", "bitflip", "nan_fields", "wrong_ids", "stranger", "unknown_msgid", "param_flood")
 BURST_S = 0.005
@@ -257,22 +258,24 @@ def account(result: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+    ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rate", type=float, default=2000.0, help="bad packets per second, all targets together (default 2000)")
+    ap.add_argument("--rate", type=cli_args.positive, default=2000.0, help="bad packets per second, all targets together (default 2000)")
     ap.add_argument("--target", choices=("both", "gcs", "sim"), default="both")
-    ap.add_argument("--duration", type=float, help="fly only the first S seconds (default: the whole mission)")
+    ap.add_argument("--duration", type=cli_args.positive, help="fly only the first S seconds (default: the whole mission)")
     ap.add_argument("--params", default=str(ROOT / "params" / "default.params"),
                     help="flightctl parameters (default: the declared defaults, the README's first flight)")
     ap.add_argument("--sim-params", help="sim_bridge parameters (default: its declared defaults)")
     ap.add_argument("--allow-list", action="store_true",
                     help=f"set GCS_SYSID_ALLOW to the fuzzer's id {GCS_SYS}; wrong_ids then also come from id {OTHER_SYS}")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seed", type=cli_args.count, default=1)
     ap.add_argument("--clean", action="store_true",
                     help=f"fly a clean run first and compare the position RMSE ({100 * RMSE_TOLERANCE:g} %% bound)")
-    ap.add_argument("--timeout", type=float, default=900.0, help="wall seconds before a flight counts as hung")
+    ap.add_argument("--timeout", type=cli_args.positive, default=900.0, help="wall seconds before a flight counts as hung")
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     args = ap.parse_args(argv)
+    cli_args.check_paths(ap, inputs=[("--params", args.params), ("--sim-params", args.sim_params)],
+                         output_files=[("--json", args.json)])
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         params_file = args.params
@@ -315,7 +318,7 @@ def main(argv=None) -> int:
     report["ok"] = ok
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        cli_args.write_text_atomically(args.json, json.dumps(report, indent=2))
     print("fuzz: " + ("every check holds" if ok else "FAILED"))
     return 0 if ok else 1
 

@@ -7,7 +7,6 @@ params/sim_default.params and params/README.md.  tests/test_param_files.py fails
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import tempfile
 from pathlib import Path
@@ -17,6 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 from flightctl.param_decls import default_params  # noqa: E402
 from flightctl.params import markdown_table  # noqa: E402
 from sim_bridge.param_decls import default_sim_params  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 HEADER = "generated from the declared defaults by tools/gen_params.py; edit the declarations, not this file"
 
@@ -44,7 +44,7 @@ def render() -> dict[str, str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="only check; exit 1 when a file is stale")
     args = ap.parse_args(argv)
     stale = []

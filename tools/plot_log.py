@@ -8,7 +8,6 @@ and the tracking errors as PNG files (default: into LOGDIR).
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 from sim_bridge.harness import plots  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 CHANNELS = ("z", "phi", "theta", "psi")
 
@@ -40,7 +40,7 @@ def load_record(csv_path: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("log", help="log directory (or its controller.csv)")
     ap.add_argument("--out", help="where to write the PNGs (default: the log directory)")
     args = ap.parse_args(argv)

@@ -45,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 from flightctl.frames import PX4_SITL_HOME, geodetic_to_ned  # noqa: E402
 from flightctl.link import LinkError, MavLink, mavlink  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 GCS_SYSID, GCS_COMPID = 255, 190
 PX4_GCS_PORT, SIM_TCP_PORT = 18570, 4560
@@ -387,20 +388,20 @@ def fly(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="px4_sitl.py", description=__doc__.split("\n\n")[1],
+    ap = cli_args.ArgumentParser(prog="px4_sitl.py", description=__doc__.split("\n\n")[1],
                                  epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--px4", metavar="DIR", help="PX4 px4_sitl_default build directory (default: $PX4_SITL_DIR)")
     ap.add_argument("--realtime", action="store_true", help="sim_bridge in real time (default: lockstep)")
     ap.add_argument("--sensors", default="raw", choices=("raw", "raw-light"), help="sim_bridge's raw sensor preset (default raw)")
-    ap.add_argument("--alt", type=float, default=2.5, metavar="M", help="takeoff height above the home (default 2.5)")
-    ap.add_argument("--hold", type=float, default=30.0, metavar="S", help="simulated seconds to hold (default 30)")
-    ap.add_argument("--instance", type=int, default=0, metavar="N", help="PX4 instance (TCP 4560+N, UDP 18570+N; default 0)")
+    ap.add_argument("--alt", type=cli_args.positive, default=2.5, metavar="M", help="takeoff height above the home (default 2.5)")
+    ap.add_argument("--hold", type=cli_args.positive, default=30.0, metavar="S", help="simulated seconds to hold (default 30)")
+    ap.add_argument("--instance", type=cli_args.count, default=0, metavar="N", help="PX4 instance (TCP 4560+N, UDP 18570+N; default 0)")
     ap.add_argument("--out", metavar="DIR", help="keep the logs (PX4's, sim_bridge's, the truth CSV) here")
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    ap.add_argument("--timeout", type=float, default=30.0, metavar="S", help="sim_bridge's --timeout (default 30)")
-    ap.add_argument("--boot-timeout", type=float, default=90.0, metavar="S", help="wall seconds to boot (default 90)")
-    ap.add_argument("--arm-timeout", type=float, default=90.0, metavar="S", help="wall seconds of refused arming (default 90)")
-    ap.add_argument("--flight-timeout", type=float, default=120.0, metavar="S", help="wall seconds per flight phase (default 120)")
+    ap.add_argument("--timeout", type=cli_args.positive, default=30.0, metavar="S", help="sim_bridge's --timeout (default 30)")
+    ap.add_argument("--boot-timeout", type=cli_args.positive, default=90.0, metavar="S", help="wall seconds to boot (default 90)")
+    ap.add_argument("--arm-timeout", type=cli_args.positive, default=90.0, metavar="S", help="wall seconds of refused arming (default 90)")
+    ap.add_argument("--flight-timeout", type=cli_args.positive, default=120.0, metavar="S", help="wall seconds per flight phase (default 120)")
     ap.add_argument("--isolate", action="store_true", default=bool(os.environ.get("PX4_SITL_ISOLATE")),
                     help="run everything in a new network namespace with only loopback (unshare --net; "
                          "PX4_SITL_ISOLATE=1)")

@@ -41,6 +41,7 @@ from sim_bridge.param_decls import default_sim_params  # noqa: E402
 from sim_bridge.harness.runner import run_flight  # noqa: E402
 from sim_bridge.harness.scenarios import SENSOR_CONDITIONS, apply_sensor_condition  # noqa: E402
 from sim_bridge.sensors import PRESETS  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 VARIANTS = ("paper", "default", "default_nolearn", "px4_pid")
 NOLEARN = {"NDO_NN_EN": 0, "NDO_DO_EN": 0, "TRN_NN_EN": 0, "TRN_DO_EN": 0}
@@ -204,39 +205,37 @@ def write_figures(out: Path, traces: dict, variants, conditions) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=3, help="seeds per condition, 1..N (default 3)")
-    ap.add_argument("--delay-seeds", type=int, default=1,
+    ap.add_argument("--seeds", type=cli_args.positive_count, default=3, help="seeds per condition, 1..N (default 3)")
+    ap.add_argument("--delay-seeds", type=cli_args.positive_count, default=1,
                     help="seeds per delay of the sweep (default 1; the 5 ms entry reuses typical_wind's)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
     ap.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated conditions")
     ap.add_argument("--delays", default=",".join(map(str, DELAYS_MS)),
                     help="comma-separated delays of the sweep in ms ('' for none)")
-    ap.add_argument("--duration", type=float, default=None, help="flight length in s (default 50)")
+    ap.add_argument("--duration", type=cli_args.positive, default=None, help="flight length in s (default 50)")
     ap.add_argument("--quick", action="store_true",
                     help="1 seed, 20 s flights, delays 0, 5, 20 ms (a smoke run: not the acceptance numbers)")
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    ap.add_argument("--jobs", type=cli_args.positive_count, default=1, help="worker processes (default 1)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--figures", metavar="DIR", help="write PNG figures here")
     args = ap.parse_args(argv)
+    cli_args.check_paths(ap, output_files=[("--json", args.json)], output_dirs=[("--figures", args.figures)])
 
     variants = [v for v in args.variants.split(",") if v]
     conditions = [c for c in args.conditions.split(",") if c]
     try:
         delays = [int(d) for d in args.delays.split(",") if d.strip()]
     except ValueError:
-        print(f"error: --delays must be integers in ms, got {args.delays!r}", file=sys.stderr)
-        return 2
+        ap.error(f"--delays must be integers in ms, got {args.delays!r}")
     for name, items, known in (("variant", variants, VARIANTS), ("condition", conditions, CONDITIONS)):
         for item in items:
             if item not in known:
-                print(f"error: unknown {name} {item!r}; allowed: {', '.join(known)}", file=sys.stderr)
-                return 2
+                ap.error(f"unknown {name} {item!r}; allowed: {', '.join(known)}")
     if args.seeds < 1 or args.delay_seeds < 1 or args.jobs < 1 or any(d < 0 for d in delays):
-        print("error: --seeds, --delay-seeds and --jobs must be >= 1, delays >= 0", file=sys.stderr)
-        return 2
+        ap.error("--seeds, --delay-seeds and --jobs must be >= 1, delays >= 0")
     seeds, delay_seeds, duration = args.seeds, args.delay_seeds, args.duration
     if args.quick:
         seeds, delay_seeds, duration, delays = 1, 1, duration or 20.0, [0, 5, 20]
@@ -290,7 +289,7 @@ def main(argv=None) -> int:
     print_report(report, wall, seeds, duration)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        cli_args.write_text_atomically(args.json, json.dumps(report, indent=2))
         print(f"wrote {args.json}", file=sys.stderr)
     if args.figures:
         write_figures(Path(args.figures), traces, variants, conditions)

@@ -39,6 +39,7 @@ from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from sim_bridge.param_decls import default_sim_params  # noqa: E402
 from sim_bridge.harness.runner import run_flight  # noqa: E402
 from sim_bridge.harness.scenarios import CONDITIONS, PAPER_TABLE3, apply_condition, is_noisy  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 MAIN_CONDITIONS = ("ideal", "wind", "wind_noise")
 ABLATION_CONDITIONS = ("ideal", "wind", "wind_noise", "mismatch", "strong_wind", "harder_wind")
@@ -74,38 +75,37 @@ def aggregate(summaries: list[dict], seeds: list[int]) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+    ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params", default=str(ROOT / "params/paper.params"), help="flightctl parameter file")
     ap.add_argument("--sim-params", default=str(ROOT / "params/sim_paper.params"), help="sim_bridge parameter file")
-    ap.add_argument("--seeds", type=int, default=5, help="noise seeds per noisy condition (default 5)")
+    ap.add_argument("--seeds", type=cli_args.positive_count, default=5, help="noise seeds per noisy condition (default 5)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated ablation variants")
     ap.add_argument("--quick", action="store_true",
                     help=f"only the variants {', '.join(QUICK_VARIANTS)} (overrides --variants)")
     ap.add_argument("--conditions", default=",".join(ABLATION_CONDITIONS), help="comma-separated conditions")
-    ap.add_argument("--duration", type=float, default=None, help="flight length in s (default: the paper's 50 s)")
-    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    ap.add_argument("--duration", type=cli_args.positive, default=None, help="flight length in s (default: the paper's 50 s)")
+    ap.add_argument("--jobs", type=cli_args.positive_count, default=os.cpu_count() or 1, help="worker processes")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--figures", metavar="DIR", help="write paper-style PNG figures here")
     args = ap.parse_args(argv)
+    cli_args.check_paths(ap, inputs=[("--params", args.params), ("--sim-params", args.sim_params)],
+                         output_files=[("--json", args.json)], output_dirs=[("--figures", args.figures)])
 
     try:
         ctrl_set, sim_set = default_params(), default_sim_params()
         ctrl_set.load(args.params)
         sim_set.load(args.sim_params)
     except (ParamError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        ap.error(f"{exc}")
     variants = list(QUICK_VARIANTS) if args.quick else [v for v in args.variants.split(",") if v]
     conditions = [c for c in args.conditions.split(",") if c]
     for name, known in (("variant", VARIANTS), ("condition", CONDITIONS)):
         for item in (variants if name == "variant" else conditions):
             if item not in known:
-                print(f"error: unknown {name} {item!r}; allowed: {', '.join(known)}", file=sys.stderr)
-                return 2
+                ap.error(f"unknown {name} {item!r}; allowed: {', '.join(known)}")
     if args.seeds < 1:
-        print("error: --seeds must be at least 1", file=sys.stderr)
-        return 2
+        ap.error("--seeds must be at least 1")
     if "full" not in variants:
         variants.insert(0, "full")
     conditions = list(dict.fromkeys([*MAIN_CONDITIONS, *conditions]))
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     print_report(report)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        cli_args.write_text_atomically(args.json, json.dumps(report, indent=2))
         print(f"wrote {args.json}", file=sys.stderr)
     if args.figures:
         write_figures(Path(args.figures), records)

@@ -39,6 +39,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 from flightctl.link import mavlink  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
+from flightctl import cli_args  # noqa: E402
 
 import px4_sitl  # noqa: E402
 
@@ -219,10 +220,10 @@ def fly_px4(px4: Path, scn: str, wind: str, seed: int, work: Path, instance: int
 # ---- the campaign --------------------------------------------------------------------------------
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="versus_px4.py", description=__doc__.split("\n\n")[1],
+    ap = cli_args.ArgumentParser(prog="versus_px4.py", description=__doc__.split("\n\n")[1],
                                  epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--px4", metavar="DIR", help="PX4 px4_sitl_default build directory (default: $PX4_SITL_DIR)")
-    ap.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
+    ap.add_argument("--seeds", type=cli_args.positive_count, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma list of {', '.join(SCENARIOS)}")
     ap.add_argument("--winds", default=",".join(WINDS), help=f"comma list of {', '.join(WINDS)}")
     ap.add_argument("--controllers", default="px4,flightctl", help="comma list of px4, flightctl")

@@ -15,11 +15,14 @@ variant: failure rate, median / p95 / max of the metrics) and the figures
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
 import time
 from pathlib import Path
+
+from flightctl import cli_args
 
 from . import campaign_report as report
 from .campaign_run import ResultsFileError, ResultStore, Progress, dask_client, fly_all, fly_traces
@@ -62,7 +65,7 @@ exit status: 0 done (or stopped by --limit), 1 some flights raised, 2 bad spec o
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = cli_args.ArgumentParser(
         prog="flightctl campaign",
         description="Monte Carlo campaigns on the in-process simulator, on Dask: fly every\n"
                     "controller variant of SPEC over sampled winds, gusts, model errors, initial\n"
@@ -73,17 +76,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("spec", metavar="SPEC.toml", help="campaign spec (see below; examples in campaigns/)")
     ap.add_argument("--out", metavar="DIR", help="output directory (default out/campaigns/<spec file stem>, "
                     "with _tune for --tune); holds results.jsonl, the resume point")
-    ap.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+    ap.add_argument("--scheduler", metavar="tcp://HOST:PORT", type=cli_args.scheduler_address,
                     help="run on this existing Dask scheduler instead of a LocalCluster")
-    ap.add_argument("--workers", type=int, metavar="N",
+    ap.add_argument("--workers", type=cli_args.positive_count, metavar="N",
                     help="LocalCluster worker processes (default: one per core)")
     ap.add_argument("--tune", action="store_true", help="search the [tune] gains and write best.params")
-    ap.add_argument("--samples", type=int, metavar="N", help="fly N disturbance samples instead of "
+    ap.add_argument("--samples", type=cli_args.positive_count, metavar="N", help="fly N disturbance samples instead of "
                     "[sampling] samples (and [tune] samples): a smaller run of the same spec")
-    ap.add_argument("--candidates", type=int, metavar="N", help="with --tune: N candidates instead "
+    ap.add_argument("--candidates", type=cli_args.positive_count, metavar="N", help="with --tune: N candidates instead "
                     "of [tune] candidates (random and lhs searches)")
     ap.add_argument("--fresh", action="store_true", help="discard the results already in --out")
-    ap.add_argument("--limit", type=int, metavar="N", help="fly at most N new flights, then stop "
+    ap.add_argument("--limit", type=cli_args.count, metavar="N", help="fly at most N new flights, then stop "
                     "(run again to continue)")
     ap.add_argument("--check", action="store_true", help="check the spec, print the plan, fly nothing")
     ap.add_argument("--no-figures", action="store_true", help="write the tables only")
@@ -95,28 +98,34 @@ def _log(*parts) -> None:
     print(*parts, file=sys.stderr, flush=True)
 
 
+def _error(text: str) -> None:
+    _log(f"flightctl campaign: error: {text}")
+
+
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.workers is not None and args.workers < 1:
-        _log("error: --workers must be at least 1")
-        return EXIT_SPEC
     if args.workers is not None and args.scheduler:
-        _log("error: --workers sizes the LocalCluster; an existing --scheduler has its own workers")
+        _error("--workers sizes the LocalCluster; an existing --scheduler has its own workers")
         return EXIT_SPEC
     try:
         spec = load_spec(args.spec, samples=args.samples, candidates=args.candidates)
         flights, gains = plan(spec, tune=args.tune)
     except SpecError as e:
-        _log(f"error: {e}")
+        _error(str(e))
         return EXIT_SPEC
     mode = "tune" if args.tune else "compare"
     variants = list(dict.fromkeys(f.variant for f in flights))
     samples = len(flights) // len(variants)
     out = Path(args.out) if args.out else Path("out/campaigns") / (spec.path.stem + ("_tune" if args.tune else ""))
+    try:
+        cli_args.check_output_dir("--out", out)
+    except cli_args.UsageError as e:
+        _error(str(e))
+        return EXIT_SPEC
     what = "candidates" if args.tune else "variants"
     intro = (f"campaign {spec.name!r} ({mode}, fingerprint {spec.fingerprint(mode)}): "
              f"{len(variants)} {what} x {samples} samples = {len(flights)} flights")
@@ -143,6 +152,7 @@ def main(argv=None) -> int:
     started = time.monotonic()
     store = None
     run = {"flown": 0}  # what runs.jsonl records of this run
+    out_existed, new_store = out.exists(), args.fresh or not (out / "results.jsonl").exists()
     try:
         store = ResultStore(out / "results.jsonl", {"campaign": spec.name, "mode": mode,
                                                     "fingerprint": spec.fingerprint(mode),
@@ -154,7 +164,20 @@ def main(argv=None) -> int:
             _log(f"  dropped {store.dropped} unfinished line at the end of {store.path}")
         errors, traces = [], {}
         if before < len(flights) or not args.no_figures:
-            with dask_client(args.scheduler, args.workers, log=_log) as client:
+            stack = contextlib.ExitStack()
+            try:
+                client = stack.enter_context(dask_client(args.scheduler, args.workers, log=_log))
+            except (OSError, TimeoutError, ValueError) as e:
+                what = f"--scheduler {args.scheduler}: cannot connect" if args.scheduler else "no LocalCluster"
+                _error(f"{what}: {e}")
+                store.close()
+                if new_store:  # leave nothing behind but what was there
+                    store.path.unlink(missing_ok=True)
+                    if not out_existed and not any(out.iterdir()):
+                        out.rmdir()
+                store = None
+                return EXIT_SPEC
+            with stack:
                 run["cluster_s"] = time.monotonic() - started
                 run["workers"] = len(client.scheduler_info().get("workers", {}))
                 progress = Progress(len(flights), before, enabled=not args.quiet)
@@ -188,7 +211,7 @@ def main(argv=None) -> int:
         run["complete"] = True
         return EXIT_FLIGHT_ERRORS if errors else 0
     except ResultsFileError as e:
-        _log(f"error: {e}")
+        _error(str(e))
         return EXIT_SPEC
     except KeyboardInterrupt:
         n = 0 if store is None else sum(f.key in store.done for f in flights)
