@@ -18,6 +18,24 @@ Quat = tuple[float, float, float, float]
 _CHUNK = 1024  # samples (or measurements) drawn at a time
 
 
+class NormalRows:
+    """Rows of ``width`` standard normals from ``rng``, drawn ``chunk`` rows per numpy call (one
+    call instead of one per step; the sequence is the same whatever the chunk)."""
+
+    def __init__(self, rng, width: int, chunk: int = _CHUNK):
+        self._rng, self._shape = rng, (chunk, width)
+        self._draws: list[list[float]] = []
+        self._next = 0
+
+    def next(self) -> list[float]:
+        if self._next >= len(self._draws):
+            self._draws = self._rng.standard_normal(self._shape).tolist()
+            self._next = 0
+        row = self._draws[self._next]
+        self._next += 1
+        return row
+
+
 def _seed(seed) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -106,17 +124,7 @@ class SensorNoise:
 
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.seed)
-        self._draws: list[list[float]] = []
-        self._next = 0
-
-    def _normals(self) -> list[float]:
-        """12 standard normals: position, velocity, attitude, rates (3 each)."""
-        if self._next >= len(self._draws):
-            self._draws = self._rng.standard_normal((_CHUNK, 12)).tolist()
-            self._next = 0
-        row = self._draws[self._next]
-        self._next += 1
-        return row
+        self._normals = NormalRows(self._rng, 12).next  # position, velocity, attitude, rates (3 each)
 
     @staticmethod
     def _add(v: Vec3, std: float, n: list[float]) -> Vec3:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightctl.rotations import quat_multiply, quat_normalize
+from sim_bridge.noise import NormalRows
 
 DEG = math.pi / 180.0
 _CHUNK = 2048
@@ -82,7 +83,6 @@ class EstimatorOutputModel:
     def __init__(self, spec: SensorSpec, dt: float, seed: int):
         self.spec, self.dt = spec, dt
         self._rng = np.random.default_rng(seed)
-        self._draws, self._next = [], 0
         start = self._rng.standard_normal(12)  # stationary start: no transient
         s = spec
         self._gm = ([GaussMarkov(s.position_sd, s.position_tau, dt, s.position_sd * start[i]) for i in range(3)]
@@ -93,14 +93,7 @@ class EstimatorOutputModel:
         self._white = [0.0] * 6  # attitude white (3), gyro white (3)
         self.delay_steps = int(round(s.delay / dt))
         self._history: deque = deque(maxlen=self.delay_steps + 1)
-
-    def _normals(self) -> list[float]:
-        if self._next >= len(self._draws):
-            self._draws = self._rng.standard_normal((_CHUNK, 18)).tolist()
-            self._next = 0
-        row = self._draws[self._next]
-        self._next += 1
-        return row
+        self._normals = NormalRows(self._rng, 18, _CHUNK).next
 
     def advance(self, true_state) -> None:
         """One physics step: new noise, and the true state into the delay line."""

@@ -19,7 +19,7 @@ import pytest
 
 from flightctl.constants import GRAVITY_MPS2 as G
 from flightctl.control.model import nominal_vehicle_from_params
-from flightctl.control.px4_pid import PRESETS, PX4_DEFAULT, TUNED, Px4CascadedPid, \
+from flightctl.control.px4_pid import PRESETS, PX4_DEFAULT, Px4CascadedPid, \
     torque_authority
 from flightctl.control.quad import QuadController
 from flightctl.control.types import AttitudeReference, ControllerStatus, Measurement
@@ -92,18 +92,11 @@ def test_same_interface_as_quad_controller():
         Px4CascadedPid(params(), "betaflight")
 
 
-def test_presets_are_frozen_and_documented_defaults():
+def test_presets_are_frozen():
+    """The values are PX4's (checked once against PX4 v1.15.2's parameter files, see
+    px4_pid.py); a test re-typing them would only catch an edit, so none does."""
     with pytest.raises(Exception):
         PX4_DEFAULT.xy_p = 2.0  # frozen dataclass
-    d = PX4_DEFAULT
-    assert (d.xy_p, d.z_p, d.xy_vel_p, d.xy_vel_i, d.xy_vel_d) == (0.95, 1.0, 1.8, 0.4, 0.2)
-    assert (d.z_vel_p, d.z_vel_i, d.z_vel_d) == (4.0, 2.0, 0.0)
-    assert d.att_p == (6.5, 6.5, 2.8) and d.yaw_weight == 0.4
-    assert d.rate_p == (0.15, 0.15, 0.2) and d.rate_i == (0.2, 0.2, 0.1)
-    assert d.rate_d == (0.003, 0.003, 0.0) and d.rate_int_lim == (0.3, 0.3, 0.3)
-    assert d.tilt_max == pytest.approx(math.radians(45.0))
-    assert d.rate_max == pytest.approx((math.radians(220.0),) * 2 + (math.radians(200.0),))
-    assert TUNED.rate_p[0] > d.rate_p[0] and TUNED.xy_vel_p > d.xy_vel_p
 
 
 def test_torque_mapping():

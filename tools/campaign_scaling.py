@@ -35,13 +35,13 @@ import csv
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from flightctl import cli_args
+from sim_bridge.harness.ports import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 TABLES = ("flights.csv", "summary.csv")
@@ -150,10 +150,6 @@ def scaling(args) -> tuple[bool, Path]:
 
 
 # --- an existing cluster, started by hand -------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stop(proc: subprocess.Popen, name: str) -> None:

@@ -53,6 +53,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from flightctl.link import mavlink  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from flightctl import cli_args  # noqa: E402
+from sim_bridge.harness.ports import free_port  # noqa: E402
 
 KINDS = ("random", "truncated", "bitflip", "nan_fields", "wrong_ids", "stranger", "unknown_msgid", "param_flood")
 BURST_S = 0.005
@@ -61,10 +62,6 @@ GCS_SYS, GCS_COMP, OUR_SYS, OTHER_SYS, STRANGER_SYS = 255, 190, 1, 42, 77
 HUGE = (float("nan"), float("inf"), float("-inf"), 1e30, -1e30)
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Packets:

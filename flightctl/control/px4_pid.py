@@ -125,6 +125,7 @@ class Px4PidGains:
 # MPC_Z_VEL_MAX_DN 1.5 m/s, MPC_TILTMAX_AIR 45 deg, MPC_THR_MIN 0.12, MPC_THR_MAX 1,
 # MPC_ACC_DECOUPLE 1), mc_pos_control_params.c (MPC_THR_XY_MARG 0.3, MPC_VELD_LP 5 Hz) and the
 # sensors module's IMU_DGYRO_CUTOFF (20 Hz in the versions read; older releases used 10 Hz).
+# Every value was checked against PX4 v1.15.2's parameter files (module.yaml / *_params.c).
 PX4_DEFAULT = Px4PidGains(
     name="px4",
     xy_p=0.95, z_p=1.0,
