@@ -50,6 +50,10 @@ DECLARATIONS: tuple[Param, ...] = (
     # wind
     _int("SIM_WIND", WIND_CODES["paper"], 0, len(WIND_MODELS) - 1, "-",
          "Wind model: " + ", ".join(f"{i} {n}" for i, n in enumerate(WIND_MODELS))),
+    _real("SIM_WIND_SPD", 5.0, 0.0, 40.0, "m/s", "Wind speed: constant's speed, gust's peak, dryden's airspeed",
+          "The paper's shear (paper) and the design winds (strong, harder) have their own fixed profiles."),
+    _real("SIM_WIND_DIR", 180.0, 0.0, 360.0, "deg", "Direction the constant wind comes from, clockwise from north",
+          "Meteorological, as a METAR gives it: 180 (the default) blows from the south towards the north."),
     # noise
     _int("SIM_NOISE_EN", 0, 0, 1, "-", "Band-limited white process noise on the six accelerations"),
     _real("SIM_NOISE_P", 4e-3, 0.0, 10.0, "(m/s^2)^2 s", "Noise power P (std sqrt(P/Ts))"),

@@ -85,6 +85,22 @@ def initial_state(start: str, reference) -> list[float]:
     raise ValueError(f"start must be one of {STARTS}, not {start!r}")
 
 
+def wind_options_from_params(name: str, p) -> dict:
+    """The wind model's options that SIM_WIND_SPD and SIM_WIND_DIR set (the others keep theirs)."""
+    speed = float(p.get("SIM_WIND_SPD", 5.0))
+    if name == "constant":
+        from_rad = math.radians(float(p.get("SIM_WIND_DIR", 180.0)))
+        # blowing towards the opposite of where it comes from; NWU: x north, y west
+        north, west = -math.cos(from_rad), math.sin(from_rad)
+        north, west = (round(v, 12) for v in (north, west))  # exact at the compass points
+        return {"vector": (speed * north, speed * west, 0.0)}
+    if name == "gust":
+        return {"peak": speed}
+    if name == "dryden":
+        return {"airspeed": speed}
+    return {}
+
+
 class Simulation:
     """Plant + wind + noise at the physics rate ``SIM_RATE_HZ``; seeded by ``SIM_SEED``."""
 
@@ -96,7 +112,9 @@ class Simulation:
         seed = int(p["SIM_SEED"])
         wind_seed, process_seed, sensor_seed, estimator_seed = np.random.SeedSequence(seed).generate_state(4)
         self.wind_name = WIND_MODELS[int(p["SIM_WIND"])]
-        self.wind = make_wind(self.wind_name, seed=int(wind_seed), **(wind_options or {}))
+        if wind_options is None:
+            wind_options = wind_options_from_params(self.wind_name, p)
+        self.wind = make_wind(self.wind_name, seed=int(wind_seed), **wind_options)
         self.process_noise = (BandLimitedWhiteNoise(float(p["SIM_NOISE_P"]), float(p["SIM_NOISE_TS"]),
                                                     6, int(process_seed))
                               if int(p["SIM_NOISE_EN"]) else None)

@@ -195,3 +195,19 @@ def test_dryden_axes_follow_the_mean_wind():
     for k in range(0, 2000, 13):
         u, v, w = still.velocity(k * 0.01, P0)  # no mean wind: u = +x, v = +y, w = +z
         assert close(west.velocity(k * 0.01, P0), (-v, 3.0 + u, w), 1e-12)  # u = +y, v = -x
+
+
+@pytest.mark.parametrize("direction, speed, expected", [(180.0, 5.0, (5.0, 0.0, 0.0)), (270.0, 3.0, (0.0, -3.0, 0.0)),
+                                                        (0.0, 2.0, (-2.0, 0.0, 0.0)), (90.0, 4.0, (0.0, 4.0, 0.0))])
+def test_sim_wind_speed_and_direction_set_the_constant_wind_over_the_command_line_too(direction, speed, expected):
+    """SIM_WIND_SPD / SIM_WIND_DIR (from where, clockwise from north) give the constant wind's
+    vector in NWU: from the west (270) it blows east, -y; the defaults are the built-in 5 m/s north."""
+    from sim_bridge.param_decls import default_sim_params
+    from sim_bridge.simulation import Simulation
+    p = default_sim_params()
+    p.update({"SIM_WIND": WIND_MODELS.index("constant"), "SIM_WIND_SPD": speed, "SIM_WIND_DIR": direction})
+    sim = Simulation(p.as_dict())
+    assert tuple(sim.wind.velocity(0.0, (0.0, 0.0, 1.0))) == pytest.approx(expected, abs=1e-12)
+    gust = default_sim_params()
+    gust.update({"SIM_WIND": WIND_MODELS.index("gust"), "SIM_WIND_SPD": speed})
+    assert Simulation(gust.as_dict()).wind.peak == speed
