@@ -19,7 +19,7 @@ system id) keeps it until it is lost (no HEARTBEAT for FS_GCS_T: the owner calls
 
 Admitted messages that are answered with a refusal are counted in :attr:`GcsPort.refused`:
 ``command_denied``, ``command_unsupported``, ``param_refused`` (a PARAM_SET the registry
-refused: not finite, out of range, not while armed), ``param_unknown`` (a name or index we do
+refused: not finite, out of range, not while armed, or of another type than the parameter's), ``param_unknown`` (a name or index we do
 not have) and ``param_list_flood`` (a PARAM_REQUEST_LIST while a list is still being sent: the
 list in progress carries on, so a flood costs one paced list at a time, never a burst).
 """
@@ -120,6 +120,9 @@ class ParamService:
             return
         version = self.params.version
         try:
+            declared = self.params.decl(name).mav_type
+            if msg.param_type != declared:  # PX4 refuses these too: the bytes would mean another number
+                raise ParamError(f"{name}: PARAM_SET of type {msg.param_type}, the parameter is {declared}")
             value = self.params.from_wire(name, msg.param_value)
             self.params.check(name, value, armed=armed)
             why = self.validator(name, value) if self.validator is not None else ""

@@ -14,7 +14,8 @@ File formats, detected from the first data line (or forced with ``fmt=``):
 * ``mavproxy``: MAVProxy, ``NAME value``.
 
 ``#`` starts a comment everywhere.  Values travel on MAVLink as float32: see :meth:`ParamSet.to_wire`
-and :meth:`ParamSet.from_wire` (INT32 encoded as PARAM_ENCODE_C_CAST, i.e. the equal float).
+and :meth:`ParamSet.from_wire` (INT32 encoded as PX4 does, PARAM_ENCODE_BYTEWISE: the integer's
+four bytes in the float field, see :func:`int_to_wire`).
 """
 from __future__ import annotations
 
@@ -60,6 +61,19 @@ class ParamFileError(ParamError):
 def f32(x: float) -> float:
     """``x`` rounded to the nearest float32 (as it travels on MAVLink)."""
     return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def int_to_wire(value: int) -> float:
+    """An INT32 parameter as PARAM_VALUE / PARAM_SET carry it from PX4: its four bytes read as a
+    float32 (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE; small integers are denormal floats).
+    Exact both ways for every int32 but the signalling-NaN bit patterns (a Python float quiets
+    them); the declared ranges stay in [0, 2^23)."""
+    return struct.unpack("<f", struct.pack("<i", value))[0]
+
+
+def wire_to_int(value: float) -> int:
+    """The INT32 whose bytes the float32 ``value`` carries (the inverse of :func:`int_to_wire`)."""
+    return struct.unpack("<i", struct.pack("<f", value))[0]
 
 
 def _is_number(v) -> bool:
@@ -280,7 +294,9 @@ class ParamSet:
 
     # --- MAVLink float32 encoding ------------------------------------------------------------
     def to_wire(self, name: str) -> float:
-        """Current value as the float32 PARAM_VALUE carries (INT32: the equal float, C cast)."""
+        """Current value as the float32 PARAM_VALUE carries (INT32: its bytes, :func:`int_to_wire`)."""
+        if self.decl(name).ptype == "INT32":
+            return int_to_wire(int(self.get(name)))
         return f32(float(self.get(name)))
 
     def from_wire(self, name: str, value: float) -> Value:
@@ -288,13 +304,13 @@ class ParamSet:
 
         REAL32: the shortest decimal that rounds to the same float32 (0.1f -> 0.1), snapped to the
         current value, ``min`` or ``max`` when it rounds like them, so echoing a value back changes
-        nothing and the range ends stay reachable.  INT32: the integer if integral, else the float
-        unchanged (``set`` then refuses it)."""
+        nothing and the range ends stay reachable.  INT32: the integer whose bytes the float
+        carries (:func:`wire_to_int`)."""
         p = self.decl(name)
+        if p.ptype == "INT32":
+            return wire_to_int(value)
         if not math.isfinite(value) or abs(value) > FLT_MAX:
             return value
-        if p.ptype == "INT32":
-            return int(value) if value == int(value) else value
         x = f32(value)
         for ref in (self._values[name], p.min, p.max):
             if f32(ref) == x:

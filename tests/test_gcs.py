@@ -23,7 +23,7 @@ from flightctl.loop_stats import LoopStats
 from flightctl.messages import StateSample
 from flightctl.modes import Mode
 from flightctl.param_decls import DECLARATIONS
-from flightctl.params import Param, ParamSet
+from flightctl.params import Param, ParamSet, int_to_wire, wire_to_int
 from flightctl.rotations import euler_to_quat
 
 pytestmark = pytest.mark.unit
@@ -142,7 +142,9 @@ class Harness:
         return ack, seen
 
     def param_set(self, name: str, value: float, ptype=mavlink.MAV_PARAM_TYPE_REAL32):
-        self.send(self.gcs.mav.param_set_encode(1, 1, name.encode("ascii"), value, ptype))
+        """PARAM_SET as QGroundControl sends it to PX4: an INT32 as its bytes (PARAM_ENCODE_BYTEWISE)."""
+        wire = int_to_wire(int(value)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else value
+        self.send(self.gcs.mav.param_set_encode(1, 1, name.encode("ascii"), wire, ptype))
 
 
 @pytest.fixture
@@ -152,6 +154,11 @@ def h():
         yield harness
     finally:
         harness.close()
+
+
+def value_of(m) -> float:
+    """A PARAM_VALUE's value: INT32 decoded from its bytes (PX4's PARAM_ENCODE_BYTEWISE)."""
+    return wire_to_int(m.param_value) if m.param_type == mavlink.MAV_PARAM_TYPE_INT32 else m.param_value
 
 
 def by_type(msgs, kind):
@@ -306,7 +313,7 @@ def test_request_data_stream_sets_group_rates(h):
 
 def test_request_message_and_autopilot_version(h):
     h.hello()
-    want = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    want = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     ack, _ = h.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
     assert (ack.target_system, ack.target_component) == (GCS_SYS, GCS_COMP)
@@ -428,7 +435,8 @@ def test_param_request_read_by_name_and_by_index(h):
     index = h.params.index("NN_HIDDEN")
     h.send(h.gcs.mav.param_request_read_encode(1, 1, b"", index))
     m = h.wait("PARAM_VALUE")
-    assert (m.param_id, m.param_value, m.param_type) == ("NN_HIDDEN", 20.0, mavlink.MAV_PARAM_TYPE_INT32)
+    assert (m.param_id, value_of(m), m.param_type) == ("NN_HIDDEN", 20, mavlink.MAV_PARAM_TYPE_INT32)
+    assert m.param_value == int_to_wire(20)  # the bytes of 20, as PX4 sends an INT32
     h.send(h.gcs.mav.param_request_read_encode(1, 1, NAME16.encode(), -1))
     assert h.wait("PARAM_VALUE").param_id == NAME16
     h.send(h.gcs.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1))
@@ -471,7 +479,7 @@ def test_param_set_int_sixteen_chars_and_armed(h):
     assert (m.param_value, m.param_type) == (0.0, mavlink.MAV_PARAM_TYPE_INT32) and h.params["NDO_NN_EN"] == 0
     h.loop.fly()
     h.param_set("NN_HIDDEN", 30.0, mavlink.MAV_PARAM_TYPE_INT32)  # needs a reboot: refused while armed
-    assert h.wait("PARAM_VALUE").param_value == 20.0
+    assert value_of(h.wait("PARAM_VALUE")) == 20
     assert "armed" in h.wait("STATUSTEXT").text
     assert h.gs.param_changes == [(NAME16, 2.5), ("NDO_NN_EN", 0)]
 
@@ -495,12 +503,12 @@ def test_a_reboot_required_parameter_is_refused_armed_and_taken_disarmed(h, name
     h.hello()
     h.loop.fly()
     h.param_set(name, value, p.mav_type)
-    assert h.wait("PARAM_VALUE", lambda m: m.param_id == name).param_value == pytest.approx(p.default)
+    assert value_of(h.wait("PARAM_VALUE", lambda m: m.param_id == name)) == pytest.approx(p.default)
     text = h.wait("STATUSTEXT").text
     assert name in text and "armed" in text and h.gs.param_changes == []
     h.loop.modes.mode = Mode.DISARMED
     h.param_set(name, value, p.mav_type)
-    assert h.wait("PARAM_VALUE", lambda m: m.param_id == name).param_value == pytest.approx(value)
+    assert value_of(h.wait("PARAM_VALUE", lambda m: m.param_id == name)) == pytest.approx(value)
     assert h.gs.param_changes == [(name, value)]
 
 

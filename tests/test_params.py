@@ -3,8 +3,9 @@ import math
 
 import pytest
 
-from flightctl.params import (MAV_INT32, MAV_REAL32, Param, ParamError, ParamFileError,
-                              ParamSet, f32, markdown_table)
+from flightctl.param_decls import DECLARATIONS
+from flightctl.params import (MAV_INT32, MAV_REAL32, Param, ParamError, ParamFileError, ParamSet, f32, int_to_wire,
+                              markdown_table, wire_to_int)
 
 pytestmark = pytest.mark.unit
 
@@ -270,14 +271,22 @@ def test_markdown_has_every_name_and_a_section_per_group(ps):
     assert markdown_table(DECLS) == md.removeprefix("# Parameters\n\n")
 
 
-def test_wire_encoding_float32_and_c_cast(ps):
+def test_wire_encoding_float32_and_px4s_bytewise_int32(ps):
+    """REAL32 as its float32; INT32 as PX4 sends it, the integer's bytes in the float field
+    (PARAM_ENCODE_BYTEWISE), exact for every int32 but the signalling-NaN patterns (a float32 NaN
+    read into a Python float comes back quiet), which no declared range comes near."""
+    import struct
     assert ps.to_wire("NDO_LAM1_Z") == f32(0.1) != 0.1
-    assert ps.to_wire("NN_HIDDEN") == 16.0
-    assert ps.from_wire("NN_HIDDEN", 32.0) == 32 and isinstance(ps.from_wire("NN_HIDDEN", 3.0), int)
+    assert struct.pack("<f", ps.to_wire("NN_HIDDEN")) == struct.pack("<i", 16)
+    assert ps.from_wire("NN_HIDDEN", int_to_wire(32)) == 32 and isinstance(ps.from_wire("NN_HIDDEN", 3.0), int)
+    assert ps.from_wire("NN_HIDDEN", 32.0) == 1107296256  # a C-cast 32.0 is another number: out of range
+    for n in (0, 1, 20, 2**23, 2**31 - 1, -1, -2**31, 2143289344):
+        assert wire_to_int(int_to_wire(n)) == n
+    assert all(0 <= p.min and p.max < 2**23 for p in DECLARATIONS if p.ptype == "INT32")
     assert ps.from_wire("NDO_LAM1_Z", f32(0.1)) == 0.1  # echo of the current value: unchanged
     assert ps.from_wire("NDO_K1", f32(0.3)) == 0.3  # shortest decimal of the float32
     assert ps.from_wire("NDO_K1", f32(100.0)) == 100.0
     edge = ParamSet([Param("NDO_KX", "REAL32", 0.0, 0.0, 0.123456789012, "-", "x")])
     assert edge.set("NDO_KX", edge.from_wire("NDO_KX", f32(0.123456789012))) == 0.123456789012
     with pytest.raises(ParamError):
-        ps.set("NN_HIDDEN", ps.from_wire("NN_HIDDEN", 2.5))
+        ps.set("NN_HIDDEN", ps.from_wire("NN_HIDDEN", 2.5))  # the bytes of 2.5: 1075838976, out of range
