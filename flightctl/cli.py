@@ -33,6 +33,7 @@ from pathlib import Path
 
 from flightctl import cli_args
 from flightctl.cli_args import UsageError
+from flightctl.geometry import FRAMES, MOT_FRAMES
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
 
@@ -59,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--then", choices=("hold", "land"), default="hold",
                     help="when a mission ends in the air: hold at its last point (default, as PX4) or land")
     ap.add_argument("--duration", type=cli_args.positive, metavar="S", help="fly only the first S seconds of the mission, then land")
-    ap.add_argument("--frame", choices=("plus", "x"), help="rotor geometry and wire order (default: MOT_FRAME)")
+    ap.add_argument("--frame", choices=MOT_FRAMES, help="rotor geometry and wire order (default: MOT_FRAME; rotors:"
+                    " the CA_ROTORn_ parameters)")
     ap.add_argument("--gcs", type=cli_args.port_or_zero, default=14551, metavar="PORT", help="ground-station UDP port (default 14551, 0 = off)")
     ap.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address the ground-station port binds (default 127.0.0.1)")
     ap.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing on the ground-station port (and, with --with-sim,"
@@ -88,7 +90,7 @@ class BundledSim:
             cmd.append("--lockstep")
         if args.sim_params:
             cmd += ["--params", args.sim_params]
-        if args.frame:
+        if args.frame in FRAMES:  # rotors: the simulator's layout is its own parameters' (--sim-params)
             cmd += ["--frame", args.frame]
         if args.quiet:
             cmd.append("--quiet")
@@ -208,7 +210,7 @@ def prepare_flight(args):
         cli_args.check_input_file("--params", args.params)
         params.load(args.params, compid=1)
     if args.frame:
-        params.set("MOT_FRAME", ("plus", "x").index(args.frame))
+        params.set("MOT_FRAME", MOT_FRAMES.index(args.frame))
     if args.mission.lower() in START_RELATIVE:
         mission = AtStart(args.mission.lower(), args.duration) if args.duration else AtStart(args.mission.lower())
     else:

@@ -97,6 +97,20 @@ def quat_ned_to_nwu(q_body_to_ned: Quat) -> Quat:
     return (q_body_to_ned[0], q_body_to_ned[1], -q_body_to_ned[2], -q_body_to_ned[3])
 
 
+def rotor_frd_to_flu(px_m: float, py_m: float, km: float) -> tuple[tuple[float, float], float]:
+    """One rotor of PX4's control allocator to our body FLU: its hub (x, y) in m and its reaction
+    torque about body +z (up) per N of thrust, in m.
+
+    PX4 (ActuatorEffectivenessRotors::computeEffectivenessMatrix, v1.15.2) places rotor i at
+    (CA_ROTORi_PX, CA_ROTORi_PY) in body FRD and gives it the moment ct (p x a) - ct KM a about the
+    FRD axes with the thrust axis a = (0, 0, -1) (up): a yaw torque +KM T about FRD +z (down), so
+    KM > 0 is a counter-clockwise rotor seen from above (module.yaml: "positive value for a rotor
+    with CCW rotation"), whose reaction turns the body clockwise: -KM T about FLU +z."""
+    x, y, _ = vec_frd_to_flu((px_m, py_m, 0.0))
+    _, _, yaw_moment = vec_frd_to_flu((0.0, 0.0, km))
+    return (x, y), yaw_moment
+
+
 def body_frd_to_ned(q_body_to_ned: Quat, v_frd: Vec3) -> Vec3:
     """Rotate a body-FRD vector into NED, e.g. ODOMETRY's body-frame velocity (child frame FRD)."""
     return mat_vec(quat_to_matrix(q_body_to_ned), v_frd)

@@ -8,7 +8,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-FRAMES = ("plus", "x")
+from flightctl.frames import rotor_frd_to_flu
+
+FRAMES = ("plus", "x")  # geometries from an arm length (MOT_FRAME / SIM_FRAME 0, 1)
+# flightctl's MOT_FRAME: the two above, and 2: each rotor from its CA_ROTORn_PX / PY / KM (PX4's
+# control allocator, "MC rotors"), in the CA_ROTORn index order on the wire
+MOT_FRAMES = FRAMES + ("rotors",)
+CA_ROTOR_COUNT = 4  # the rotors of a quadrotor: CA_ROTOR0..3 (PX4 declares up to 12)
 
 
 @dataclass(frozen=True, slots=True)
@@ -16,11 +22,14 @@ class RotorGeometry:
     """Rotor hub positions in body FLU (m) and yaw-moment signs, in wire order.
 
     ``yaw_sign[i] * k_m * T_i`` is rotor i's reaction torque about body z (up): a rotor spinning
-    clockwise seen from above pushes the body counter-clockwise (+z).
+    clockwise seen from above pushes the body counter-clockwise (+z).  ``yaw_moment``, when given
+    (the PX4 rotors of :func:`rotor_geometry_from_px4`), is each rotor's own torque per N about
+    body z (m), and the allocation uses it in place of ``yaw_sign * k_m``.
     """
 
     positions: tuple[tuple[float, float], ...]
     yaw_sign: tuple[float, ...]
+    yaw_moment: tuple[float, ...] | None = None
 
 
 def rotor_geometry(frame: str, arm_length: float) -> RotorGeometry:
@@ -36,12 +45,35 @@ def rotor_geometry(frame: str, arm_length: float) -> RotorGeometry:
     raise ValueError(f"frame must be one of {FRAMES}, not {frame!r}")
 
 
+def rotor_geometry_from_px4(rotors) -> RotorGeometry:
+    """The rotors of PX4's control allocator ("MC rotors"), in their CA_ROTORn index order (the wire
+    order): ``rotors`` is (CA_ROTORn_PX, CA_ROTORn_PY, CA_ROTORn_KM) per rotor, positions in body
+    FRD (m) and KM the moment ratio, positive for a counter-clockwise rotor seen from above.  Each is
+    converted to body FLU by flightctl.frames.rotor_frd_to_flu; the thrust axis is the body's
+    (PX4's CA_ROTORn_AX/AY/AZ default), the rotor's height (CA_ROTORn_PZ) does not enter a quad's
+    allocation with vertical thrust axes, and every rotor's thrust coefficient is the same
+    (CA_ROTORn_CT: flightctl's motor curve, MOT_)."""
+    rotors = tuple(rotors)
+    if len(rotors) != CA_ROTOR_COUNT:
+        raise ValueError(f"a quadrotor has {CA_ROTOR_COUNT} rotors (CA_ROTOR0..3), not {len(rotors)}")
+    positions, yaw_moment = [], []
+    for px, py, km in rotors:
+        position, moment = rotor_frd_to_flu(float(px), float(py), float(km))
+        positions.append(position)
+        yaw_moment.append(moment)
+    return RotorGeometry(tuple(positions), tuple(math.copysign(1.0, m) for m in yaw_moment),
+                         tuple(yaw_moment))
+
+
 def allocation_matrix(geometry: RotorGeometry, yaw_moment_coeff: float) -> tuple[tuple[float, ...], ...]:
-    """Eq 4 for any geometry: [T, tau_phi, tau_theta, tau_psi] = A [T_1 .. T_4]."""
+    """Eq 4 for any geometry: [T, tau_phi, tau_theta, tau_psi] = A [T_1 .. T_4].  A geometry with
+    per-rotor yaw moments (:func:`rotor_geometry_from_px4`) ignores ``yaw_moment_coeff``."""
+    yaw = (geometry.yaw_moment if geometry.yaw_moment is not None
+           else tuple(s * yaw_moment_coeff for s in geometry.yaw_sign))
     return (tuple(1.0 for _ in geometry.positions),
             tuple(y for _, y in geometry.positions),
             tuple(-x for x, _ in geometry.positions),
-            tuple(s * yaw_moment_coeff for s in geometry.yaw_sign))
+            yaw)
 
 
 def rotor_command(thrust_n: float, thrust_max_n: float) -> float:

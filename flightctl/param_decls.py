@@ -5,6 +5,7 @@ defaults are our best tuning; ``params/paper.params`` holds the paper's Table 1-
 """
 from __future__ import annotations
 
+from flightctl.geometry import CA_ROTOR_COUNT
 from flightctl.params import Param, ParamSet
 from flightctl.params import int_param as _int
 from flightctl.params import real_param as _real
@@ -100,8 +101,38 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           "Table 1 calls it 'K_m thrust factor 0.6059 m'; real quadrotors have 0.01-0.03 m."),
     # --- MOT: motor command model -----------------------------------------------------------
     _real("MOT_T_MAX", 4.0, 0.1, 100.0, "N", "Thrust of one rotor at full command (T = T_max u^2)"),
-    _int("MOT_FRAME", 0, 0, 1, "-", "Rotor geometry and wire order: 0 plus (paper), 1 PX4 quad-X",
+    _int("MOT_FRAME", 0, 0, 2, "-",
+         "Rotor geometry and wire order: 0 plus (paper), 1 PX4 quad-X, 2 the CA_ROTORn_ parameters",
+         "0 and 1 place the rotors from VEH_ARM and take the yaw moment from VEH_KM; 2 takes each"
+         " rotor's position and moment ratio from CA_ROTOR0..3_PX / PY / KM, as PX4's control"
+         " allocator does (VEH_ARM and VEH_KM then unused), the rotors on the wire in that order.",
          reboot=True),
+    *[p for i in range(CA_ROTOR_COUNT) for p in (
+        _real(f"CA_ROTOR{i}_PX", 0.0, -100.0, 100.0, "m",
+              f"Position of rotor {i} along the body X axis (front) from the CoG (MOT_FRAME 2)",
+              "PX4's control allocator (body FRD); a quadrotor's four rotors are CA_ROTOR0..3.",
+              reboot=True),
+        _real(f"CA_ROTOR{i}_PY", 0.0, -100.0, 100.0, "m",
+              f"Position of rotor {i} along the body Y axis (right) from the CoG (MOT_FRAME 2)",
+              "PX4's control allocator (body FRD: positive to the right).", reboot=True),
+        _real(f"CA_ROTOR{i}_KM", 0.05, -1.0, 1.0, "m",
+              f"Moment ratio of rotor {i}: yaw torque = KM x thrust; > 0 counter-clockwise (MOT_FRAME 2)",
+              "PX4's sign: positive for a rotor spinning counter-clockwise seen from above, whose"
+              " reaction yaws the body clockwise; negative for a clockwise rotor.", reboot=True))],
+    _real("MOT_TAU", 0.0, 0.0, 0.5, "s", "Rotor time constant the command lead compensates (0: no lead)",
+          "The rotors' first-order lag (on the command, as the simulator's SIM_MOT_TAU and Gazebo's"
+          " motor model): the NN + DO controller's rotor commands lead it so the rotors respond with"
+          " MOT_TAU_RESP instead (flightctl.control.model.RotorLagLead).  The lead multiplies the"
+          " high-frequency command change by MOT_TAU / MOT_TAU_RESP."),
+    _real("MOT_TAU_RESP", 0.01, 0.001, 0.5, "s", "Rotor time constant the command lead leaves (MOT_TAU > 0)",
+          "At most MOT_TAU."),
+    _int("MOT_DESAT", 1, 0, 1, "-",
+         "Saturated rotors: 0 clip each rotor; 1 PX4's sequential desaturation (yaw given up first)",
+         "1 (PX4's ControlAllocationSequentialDesaturation with MC_AIRMODE 0): when a rotor thrust is"
+         " out of its range, the collective thrust is lowered (never raised), then the roll and the"
+         " pitch torque reduced, and the yaw torque is allocated last, into what is left (15 % above"
+         " full thrust allowed, then the collective lowered again); what remains out of range is"
+         " clipped.  0: each rotor clipped on its own, which loses roll and pitch with the yaw."),
     _int("MOT_CURVE", 0, 0, 1, "-", "Motor curve: 0 T = MOT_T_MAX u^2, 1 rotor speed affine in u (Gazebo)",
          "1: omega = MOT_W_SLOPE u + MOT_W_OFS and T = MOT_K_T omega^2, the motor model of Gazebo's"
          " iris as PX4 SITL drives it (omega = 1000 u + 100 rad/s, k = 5.84e-6 N/(rad/s)^2); set"

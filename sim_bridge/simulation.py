@@ -10,6 +10,7 @@ import numpy as np
 
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.flatness import attitude_from_acceleration, attitude_reference_derivatives
+from flightctl.frames import vec_frd_to_flu
 from flightctl.geometry import FRAMES
 
 from .noise import BandLimitedWhiteNoise, SensorNoise
@@ -34,10 +35,11 @@ def control_divider(physics_rate_hz: float, control_rate_hz: float) -> int:
 
 def rotor_positions_from_params(p):
     """SIM_ROT_POS_EN 1: the four hubs from SIM_ROTn_PX / SIM_ROTn_PY (body FRD, PX4's CA_ROTORn_PX
-    / PY convention) as body FLU (x, -y); 0: None (from SIM_ARM and SIM_FRAME)."""
+    / PY convention) as body FLU (flightctl.frames); 0: None (from SIM_ARM and SIM_FRAME)."""
     if not int(p.get("SIM_ROT_POS_EN", 0)):
         return None
-    return tuple((float(p[f"SIM_ROT{i}_PX"]), -float(p[f"SIM_ROT{i}_PY"])) for i in range(4))
+    return tuple(vec_frd_to_flu((float(p[f"SIM_ROT{i}_PX"]), float(p[f"SIM_ROT{i}_PY"]), 0.0))[:2]
+                 for i in range(4))
 
 
 def vehicle_from_params(p) -> VehicleParams:

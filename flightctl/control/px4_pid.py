@@ -166,9 +166,15 @@ PRESETS = {"px4": PX4_DEFAULT, "tuned": TUNED}
 
 
 def torque_authority(vehicle) -> tuple[float, float, float]:
-    """N m per unit of PX4's normalised torque (roll, pitch, yaw); see the module docstring."""
-    lt = vehicle.arm_length * vehicle.thrust_max
-    return (lt, lt, 2.0 * vehicle.yaw_moment_coeff * vehicle.thrust_max)
+    """N m per unit of PX4's normalised torque (roll, pitch, yaw); see the module docstring.  With
+    per-rotor positions (MOT_FRAME 2) l is the mean hub distance and k_m the mean |CA_ROTORn_KM|."""
+    arm, k_m = vehicle.arm_length, vehicle.yaw_moment_coeff
+    if vehicle.frame == "rotors":
+        n = len(vehicle.rotors)
+        arm = sum(math.hypot(px, py) for px, py, _ in vehicle.rotors) / n
+        k_m = sum(abs(km) for _, _, km in vehicle.rotors) / n
+    lt = arm * vehicle.thrust_max
+    return (lt, lt, 2.0 * k_m * vehicle.thrust_max)
 
 
 def _lowpass_alpha(cutoff_hz: float, dt: float) -> float:

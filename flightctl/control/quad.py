@@ -23,7 +23,7 @@ import math
 from flightctl.rotations import body_rates_to_euler_rates, quat_to_euler
 
 from .guidance import Guidance, GuidanceGains, attitude_reference
-from .model import AttitudeAltitudeModel, hold_output, nominal_vehicle_from_params
+from .model import AttitudeAltitudeModel, RotorLagLead, hold_output, nominal_vehicle_from_params
 from .ndo import CompositeLearningNdo, NdoGains
 from .translational import CommandFilter, TranslationalModel, vertical_specific_force
 from .types import (DEFAULT_Q_TOL, AttitudeReference, ControlOutput, ControllerStatus,
@@ -106,6 +106,15 @@ class QuadController:
         self._yaw = None
         self.rejected_measurements = 0
         self._last_output: ControlOutput | None = None
+        self.lead = self._rotor_lag_lead(self.params)
+
+    @staticmethod
+    def _rotor_lag_lead(params) -> RotorLagLead | None:
+        """The command lead of MOT_TAU (None when it is 0); ValueError for MOT_TAU_RESP > MOT_TAU."""
+        tau = float(params.get("MOT_TAU", 0.0))
+        if tau <= 0.0:
+            return None
+        return RotorLagLead(tau, min(float(params["MOT_TAU_RESP"]), tau), 1.0 / float(params["LOOP_RATE_HZ"]))
 
     def _guidance_gains(self) -> GuidanceGains:
         p = self.params
@@ -123,6 +132,10 @@ class QuadController:
             raise ValueError(f"{', '.join(changed)}: cannot change on a built controller (reboot required)")
         divider = translational_divider(new["LOOP_RATE_HZ"], new["TRN_RATE_HZ"])
         gains, trn_gains = ndo_gains_from_params(new), trn_gains_from_params(new)  # may raise: before any change
+        lead = self._rotor_lag_lead(new)
+        if lead is not None and self.lead is not None and lead.a == self.lead.a and lead.gain == self.lead.gain:
+            lead = self.lead  # unchanged: keep the modelled rotor state
+        self.lead = lead
         self.params = new
         self.model.__init__(nominal_vehicle_from_params(new))
         self.inner.set_gains(gains)
@@ -142,6 +155,8 @@ class QuadController:
         self._reset_translational()
         self._yaw = None
         self._last_output = None  # the command filter restarts on the reference, as a new controller's
+        if self.lead is not None:
+            self.lead.reset()
 
     def _reset_translational(self) -> None:
         """The next step starts the observer on the measured state and the filter on the command."""
@@ -193,9 +208,14 @@ class QuadController:
         if yaw_des != xi_des[3]:
             att.xi = xi_des = (xi_des[0], xi_des[1], xi_des[2], yaw_des)
         thrusts = self.inner.step(xi, xi_dot, xi_des, att.xi_dot, att.xi_ddot, dt, freeze=freeze)
-        command = self.model.motor.command
-        commands = [command(tt) for tt in thrusts]
-        out = ControlOutput(thrusts, commands, reference, att, xi, xi_dot, self.inner.status.saturated)
+        motor = self.model.motor
+        commands = [motor.command(tt) for tt in thrusts]
+        saturated = self.inner.status.saturated
+        if self.lead is not None:  # MOT_TAU: lead the rotors' lag (the thrusts reported are the commanded)
+            commands, clipped = self.lead.command(commands)
+            thrusts = [motor.thrust(u) for u in commands]
+            saturated = saturated or clipped
+        out = ControlOutput(thrusts, commands, reference, att, xi, xi_dot, saturated)
         self._last_output = out
         return out
 
