@@ -26,15 +26,15 @@ def _per_axis(prefix, default, lo, hi, unit, what, eq):
 
 DECLARATIONS: tuple[Param, ...] = tuple([
     # --- NDO: the composite-learning NN + disturbance-observer inner loop (Table 2) ---------
-    *_per_channel("NDO_LAM1", (2.5, 15.0, 15.0, 2.0), 0.0, 1000.0, "1/s",
+    *_per_channel("NDO_LAM1", (2.5, 10.0, 10.0, 2.0), 0.0, 1000.0, "1/s",
                   "Filtered-error gain lambda1", "eq 17, 21"),
     *_per_channel("NDO_LAM2", (0.875, 3.0, 3.0, 0.4), 0.0, 10000.0, "1/s^2",
                   "Filtered-error integral gain lambda2", "eq 17, 21"),
-    *_per_channel("NDO_K1", (20.0, 60.0, 60.0, 20.0), 0.0, 2000.0, "1/s",
+    *_per_channel("NDO_K1", (10.0, 30.0, 30.0, 20.0), 0.0, 2000.0, "1/s",
                   "Sliding-surface and observer gain k1", "eq 22, 25"),
-    *_per_channel("NDO_K2", (10.0, 50.0, 50.0, 10.0), 0.0, 1000.0, "-",
+    *_per_channel("NDO_K2", (5.0, 8.0, 8.0, 10.0), 0.0, 1000.0, "-",
                   "Tracking-error learning gain k2", "eq 26, 28"),
-    *_per_channel("NDO_K3", (5.0, 20.0, 20.0, 5.0), 0.0, 1000.0, "-",
+    *_per_channel("NDO_K3", (2.5, 3.0, 3.0, 5.0), 0.0, 1000.0, "-",
                   "Composite (observer-error) learning gain k3", "eq 26, 28"),
     *_per_channel("NDO_K4", (0.3, 0.6, 0.6, 0.3), 0.0, 100.0, "-",
                   "Disturbance-observer gain k4", "eq 28-29"),
@@ -87,7 +87,7 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           " position loops do; the command filter and the attitude loop run at the full control rate."
           " A value that does not divide the rate flown is refused at start (250 divides the 250 Hz of"
           " lockstep and the 1 kHz in process)."),
-    _real("TRN_FLT_BW", 15.0, 1.0, 200.0, "rad/s",
+    _real("TRN_FLT_BW", 12.0, 1.0, 200.0, "rad/s",
           "Bandwidth of the critically damped command filter before the attitude loop"),
     _int("TRN_HIDDEN", 20, 1, 200, "-", "Hidden sigmoid units of the translational ELM", reboot=True),
     _int("TRN_SEED", 2, 0, 1000000, "-", "Seed of the translational ELM's input weights", reboot=True),
@@ -119,12 +119,12 @@ DECLARATIONS: tuple[Param, ...] = tuple([
               f"Moment ratio of rotor {i}: yaw torque = KM x thrust; > 0 counter-clockwise (MOT_FRAME 2)",
               "PX4's sign: positive for a rotor spinning counter-clockwise seen from above, whose"
               " reaction yaws the body clockwise; negative for a clockwise rotor.", reboot=True))],
-    _real("MOT_TAU", 0.0, 0.0, 0.5, "s", "Rotor time constant the command lead compensates (0: no lead)",
+    _real("MOT_TAU", 0.05, 0.0, 0.5, "s", "Rotor time constant the command lead compensates (0: no lead)",
           "The rotors' first-order lag (on the command, as the simulator's SIM_MOT_TAU and Gazebo's"
           " motor model): the NN + DO controller's rotor commands lead it so the rotors respond with"
           " MOT_TAU_RESP instead (flightctl.control.model.RotorLagLead).  The lead multiplies the"
           " high-frequency command change by MOT_TAU / MOT_TAU_RESP."),
-    _real("MOT_TAU_RESP", 0.01, 0.001, 0.5, "s", "Rotor time constant the command lead leaves (MOT_TAU > 0)",
+    _real("MOT_TAU_RESP", 0.015, 0.001, 0.5, "s", "Rotor time constant the command lead leaves (MOT_TAU > 0)",
           "At most MOT_TAU."),
     _int("MOT_DESAT", 1, 0, 1, "-",
          "Saturated rotors: 0 clip each rotor; 1 PX4's sequential desaturation (yaw given up first)",
