@@ -490,7 +490,7 @@ REBOOT_REQUIRED = [p.name for p in DECLARATIONS if p.reboot_required and p.name 
 def _other_value(p):
     """A legal value of ``p`` other than its default."""
     if p.mav_type == mavlink.MAV_PARAM_TYPE_REAL32:
-        return float(p.default * 1.5)
+        return round(p.default * 1.5, 6) if p.default != 0.0 else float(p.min + 0.6 * (p.max - p.min))
     return int(p.default + 1 if p.default + 1 <= p.max else p.default - 1)
 
 

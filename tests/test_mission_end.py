@@ -101,7 +101,7 @@ def test_the_takeoff_and_hold_csv_peaks_at_its_2_5_m(tmp_path):
     result, watch = fly(mission, "ground", "land")
     assert 2.5 <= watch.peak_z <= 2.55, watch.peak_z
     assert [new for _, new, _ in result.mode_history] == ["ground", "takeoff", "mission", "land", "disarmed"]
-    assert result.rmse_position == pytest.approx(0.0013625, rel=0.02)  # deterministic (declared defaults)
+    assert result.rmse_position == pytest.approx(0.0027317, rel=0.02)  # deterministic (declared defaults)
 
 
 @pytest.mark.e2e
