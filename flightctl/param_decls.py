@@ -5,6 +5,7 @@ defaults are our best tuning; ``params/paper.params`` holds the paper's Table 1-
 """
 from __future__ import annotations
 
+from flightctl.estimation.params import EST_DECLARATIONS
 from flightctl.params import Param, ParamSet
 from flightctl.params import int_param as _int
 from flightctl.params import real_param as _real
@@ -180,6 +181,8 @@ DECLARATIONS: tuple[Param, ...] = tuple([
          "Ground station allowed to command and set parameters: 0 any id but ours, else only it",
          "As PX4: by default any system id but the vehicle's own (QGroundControl and MAVProxy use 255,"
          " MAVSDK 245).  Messages from other ids are ignored and counted."),
+    # --- EKF2_ / EST_: the state estimator (flightctl/estimation/params.py declares them) --------
+    *EST_DECLARATIONS,
 ])
 
 

@@ -67,7 +67,7 @@ def int_to_wire(value: int) -> float:
     """An INT32 parameter as PARAM_VALUE / PARAM_SET carry it from PX4: its four bytes read as a
     float32 (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE; small integers are denormal floats).
     Exact both ways for every int32 but the signalling-NaN bit patterns (a Python float quiets
-    them); the declared ranges stay in [0, 2^23)."""
+    them); the declared ranges stay in [0, 0x7F800000], below every NaN pattern."""
     return struct.unpack("<f", struct.pack("<i", value))[0]
 
 

@@ -490,7 +490,7 @@ REBOOT_REQUIRED = [p.name for p in DECLARATIONS if p.reboot_required and p.name 
 def _other_value(p):
     """A legal value of ``p`` other than its default."""
     if p.mav_type == mavlink.MAV_PARAM_TYPE_REAL32:
-        return float(p.default * 1.5)
+        return float(p.default * 1.5) if p.default else float(p.min + p.max) / 2.0
     return int(p.default + 1 if p.default + 1 <= p.max else p.default - 1)
 
 
@@ -509,7 +509,7 @@ def test_a_reboot_required_parameter_is_refused_armed_and_taken_disarmed(h, name
     h.loop.modes.mode = Mode.DISARMED
     h.param_set(name, value, p.mav_type)
     assert value_of(h.wait("PARAM_VALUE", lambda m: m.param_id == name)) == pytest.approx(value)
-    assert h.gs.param_changes == [(name, value)]
+    assert h.gs.param_changes == [(name, pytest.approx(value))]
 
 
 def test_long_statustext_is_chunked(h):

@@ -282,7 +282,7 @@ def test_wire_encoding_float32_and_px4s_bytewise_int32(ps):
     assert ps.from_wire("NN_HIDDEN", 32.0) == 1107296256  # a C-cast 32.0 is another number: out of range
     for n in (0, 1, 20, 2**23, 2**31 - 1, -1, -2**31, 2143289344):
         assert wire_to_int(int_to_wire(n)) == n
-    assert all(0 <= p.min and p.max < 2**23 for p in DECLARATIONS if p.ptype == "INT32")
+    assert all(0 <= p.min and p.max < 0x7F800001 for p in DECLARATIONS if p.ptype == "INT32")  # below the NaN patterns
     assert ps.from_wire("NDO_LAM1_Z", f32(0.1)) == 0.1  # echo of the current value: unchanged
     assert ps.from_wire("NDO_K1", f32(0.3)) == 0.3  # shortest decimal of the float32
     assert ps.from_wire("NDO_K1", f32(100.0)) == 100.0
