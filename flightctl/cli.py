@@ -136,7 +136,8 @@ def _stop(proc: subprocess.Popen, grace: float) -> int | None:
     return proc.wait()
 
 
-EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "vehicle_lost": 3, "link_closed": 3,
+EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "arming_refused": 5, "vehicle_lost": 3,
+               "link_closed": 3,
                "out_of_limits": 6}
 
 

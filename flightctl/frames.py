@@ -219,3 +219,18 @@ def course_over_ground_cdeg(v_ned_mps: Vec3, min_speed_mps: float = 0.1) -> int:
         return _UINT16_MAX
     cdeg = int(round(math.degrees(math.atan2(v_ned_mps[1], v_ned_mps[0])) * 100.0)) % 36000
     return cdeg
+
+
+def degE7_to_deg(value: int) -> float:
+    """MAVLink's degE7 (HIL_GPS, HIL_STATE_QUATERNION lat/lon) to degrees."""
+    return value * 1e-7
+
+
+def mm_to_m(value: int) -> float:
+    """MAVLink's millimetres (altitudes) to metres."""
+    return value * 1e-3
+
+
+def cm_to_m(value: int) -> float:
+    """MAVLink's centimetres (HIL_GPS eph / epv) to metres."""
+    return value * 0.01

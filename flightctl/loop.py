@@ -5,8 +5,11 @@
 (``sim_bridge.harness``, what the reproduction, the campaigns and the realistic-sensor figures
 fly).  Both go through the same code from "a state sample arrived" to "rotor commands leave":
 
-1. the transport's samples newer than the last one acted on; the input guard
-   (flightctl.guards.SampleGuard) keeps the newest acceptable one;
+1. the transport's items newer than the last one answered become state samples through the state
+   source (flightctl.state_source, EST_SOURCE: our estimator on the raw sensors, an external
+   ODOMETRY, or the truth); a sensor sample without a state yet (the estimator aligning) is
+   answered at once, disarmed; truth items score the flight (flightctl.state_source.TruthScore);
+   the input guard (flightctl.guards.SampleGuard) keeps the newest acceptable state sample;
 2. ``dt`` from the samples' own clock, clamped; the setpoint sampled once from what the current
    mode flies (a Reference, handed to the controller);
 3. the guarded controller step (flightctl.guards.guarded_step): adaptation frozen while the
@@ -44,17 +47,22 @@ from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
 from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_s, Shifted, Truncated,
                                 resolve_at_start, takeoff_trajectory)
-from flightctl.modes import (SCORED, Facts, Mode, ModeMachine, is_airborne_start, level_and_still,
-                             parameter_problems)
+from flightctl.modes import (SCORED, Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
+                             level_and_still, parameter_problems)
+from flightctl.sensor_input import SensorSample, TruthSample
+from flightctl.state_source import TruthScore, make_source
 
 VEHICLE_WAIT_S = 15.0       # how long to wait for the vehicle at start
 HEARTBEAT_PERIOD_S = 1.0
 STOP_GRACE_S = 0.25         # after motors to zero on a signal: answer one more sample, or wait this long
 ALARM_PERIOD_S = 1.0        # a repeating numerical alarm is sent at most this often
 ALIVE_CHECK_S = 0.1
+AUTO_ARM_RETRY_S = 0.5      # a ground start whose arming is refused tries again this often ...
+AUTO_ARM_WAIT_S = 60.0      # ... for this long (flight time), then gives up
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
             Mode.HOLD: mavlink.MAV_SEVERITY_WARNING}
 ZERO4 = [0.0, 0.0, 0.0, 0.0]
+STEP_KIND = {"ekf": "sensors", "odometry": "odometry", "truth": "truth"}
 
 
 @dataclass
@@ -99,6 +107,11 @@ class FlightLoop:
         self.modes = ModeMachine(self._on_mode, options.then)
         self.guard = SampleGuard(self.params)
         self.land = LandDetector(self.params)       # landed until the vehicle is seen flying
+        self.state_source = make_source(self.params)  # EST_SOURCE: our EKF, ODOMETRY or the truth
+        if hasattr(transport, "set_step_kind"):  # what steps the flight: the source's input
+            transport.set_step_kind(STEP_KIND[self.state_source.name])
+        self.truth_score = TruthScore()
+        self.unanswered_without_state = 0           # sensor samples answered before a state existed
         self._landed_since: float | None = 0.0      # loop time since which the detector says landed
         self._ground_since = 0.0                    # loop time GROUND was entered
         self._mission_ends_on_ground = self._mission_truncated = False
@@ -135,6 +148,7 @@ class FlightLoop:
         self._next_progress_t = options.progress_period_s
         self._stop_requests, self._stop_handled, self.stop_signal = 0, 0, None
         self._stop_deadline: float | None = None
+        self._auto_arm_pending, self._auto_arm_next_t, self._auto_arm_why = False, 0.0, ""
 
     @property
     def armed(self) -> bool:
@@ -156,7 +170,23 @@ class FlightLoop:
                 facts.not_level_or_still = level_and_still(sample.measurement, self.params)
         if arming:
             facts.param_problems = parameter_problems(self.params, self.options.rate_hz)
+            facts.estimator_problem = self._estimator_problem()
         return facts
+
+    def _estimator_problem(self) -> str:
+        """Why our estimate is not fit to arm on ('' if it is, or if the state is not ours): as
+        PX4's preflight checks want EKF2 healthy with a GPS position."""
+        estimate = self.state_source.estimate
+        if self.state_source.name != "ekf":
+            return ""
+        if estimate is None or not estimate.flags.aligned:
+            return "not aligned"
+        flags = estimate.flags
+        if not flags.healthy:
+            return flags.reason or "not healthy"
+        if flags.dead_reckoning or not flags.gps_pos:
+            return "no GPS position yet (EKF2_GPS_CHECK, EKF2_REQ_GPS_H)"
+        return ""
 
     def _event(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, to_gcs: bool = True) -> None:
         """Every transition and failsafe: the events log, STATUSTEXT to the GCS, stderr."""
@@ -220,6 +250,36 @@ class FlightLoop:
                     pass
 
     # --- one control step -------------------------------------------------------------------
+    def _states(self, items):
+        """The transport's items as state samples (the state source); truth items to the score; a
+        sensor sample the source makes no state of (the estimator aligning) answered at once."""
+        source = self.state_source
+        out = []
+        for item, t_ns in items:
+            kind = type(item)
+            if kind is TruthSample:
+                self.truth_score.truth(item, source)
+                if source.name != "truth":
+                    continue
+            state = source.accept(item)
+            if state is not None:
+                out.append((state, t_ns))
+            elif kind is SensorSample:
+                self._answer_without_state(item.time_usec)
+        return out
+
+    def _answer_without_state(self, time_usec: int) -> None:
+        """A sensor sample, but no state (the estimator not aligned yet, or restarting): the
+        simulator still gets its answer (lockstep waits for it): motors off when disarmed, equal
+        rotor commands at hover (failsafe: its thrust) when armed."""
+        self.unanswered_without_state += 1
+        if not self.modes.armed:
+            commands = ZERO4
+        else:
+            fraction = 1.0 if not self.modes.in_failsafe else float(self.params["FS_DESC_THR"])
+            commands = hover_commands(self.params, fraction)
+        self.transport.send_command(time_usec, commands, self.modes.armed)
+
     def _newest_accepted(self, samples):
         """The newest sample the guard accepts (each is checked in order, as each is the
         'previous accepted' of the next); older accepted ones are skipped, and counted."""
@@ -285,6 +345,10 @@ class FlightLoop:
             self._landed_since = t
         elif not landed:
             self._landed_since = None
+        if landed != was_landed:
+            self.state_source.set_landed(landed)  # the estimator's zero-velocity updates (EKF2's in_air)
+        if self.truth_score.truth_samples:
+            self.truth_score.step(time_usec, measurement, reference, flown_mode in SCORED, self.state_source)
         self._last_reference = reference
         self._in_step = True
         modes.on_step(t + dt >= self._takeoff_end, t + dt > trajectory.duration - 1e-9, self._mission_ends_on_ground,
@@ -324,6 +388,8 @@ class FlightLoop:
             latency_us = (sent_ns - received_ns) * 1e-3
             for observer in self.observers:
                 observer.write_step(t, sample, out, self.controller, commands, latency_us, flown_mode)
+        if self._auto_arm_pending and t >= self._auto_arm_next_t:
+            self._retry_auto_arm(t, sample)
         if self._flown and modes.mode is Mode.DISARMED:
             self._finish(self._end_of_flight())
         elif self._stop_deadline is not None and not modes.armed:
@@ -354,11 +420,34 @@ class FlightLoop:
             self._event("airborne start with parameter problems: " + "; ".join(facts.param_problems),
                         mavlink.MAV_SEVERITY_WARNING)
         self.modes.start(airborne, facts, self.options.auto_arm)
+        if not airborne and self.options.auto_arm and not self.modes.armed:
+            # refused (the estimator still needs its GPS checks, say): try again until it arms
+            self._auto_arm_pending, self._auto_arm_next_t = True, AUTO_ARM_RETRY_S
+            self._auto_arm_why = arming_refusal(facts)
+            self._event(f"waiting to arm: {self._auto_arm_why}", mavlink.MAV_SEVERITY_NOTICE)
         if not self.options.quiet:
             where = ("in the air" if airborne else "on the ground: taking off" if self.modes.armed
                      else "on the ground, disarmed")
             print(f"flightctl: vehicle found ({sample.source} state), {'armed ' if self.armed else ''}{where}",
                   file=sys.stderr, flush=True)
+
+    def _retry_auto_arm(self, t: float, sample) -> None:
+        self._auto_arm_next_t = t + AUTO_ARM_RETRY_S
+        if self.modes.mode is not Mode.DISARMED:
+            self._auto_arm_pending = False  # armed meanwhile (a ground station did)
+            return
+        facts = self._facts(sample, arming=True)
+        accepted, _ = self.modes.request("arm", facts)
+        why = arming_refusal(facts)
+        if accepted:
+            self._auto_arm_pending = False
+            self.modes.request("takeoff", facts)
+        elif t >= AUTO_ARM_WAIT_S:
+            self._auto_arm_pending = False
+            self._finish("arming_refused", f"gave up arming after {AUTO_ARM_WAIT_S:.0f} s: {why}")
+        elif why != self._auto_arm_why:
+            self._auto_arm_why = why
+            self._event(f"waiting to arm: {why}", mavlink.MAV_SEVERITY_NOTICE)
 
     def _end_of_flight(self) -> str:
         """signal, failsafe (a failsafe acted), completed (the mission flown and landed within
@@ -411,6 +500,9 @@ class FlightLoop:
         if name == "LOOP_RATE_HZ" and float(value) != float(self.options.rate_hz):
             return (f"LOOP_RATE_HZ: flightctl flies at {self.options.rate_hz:g} Hz, the rate it was started "
                     f"with (--rate); it cannot change over MAVLink")
+        if name == "EST_SOURCE" and int(value) != int(self.params["EST_SOURCE"]):
+            return (f"EST_SOURCE: flightctl flies on {self.state_source.name}, chosen at start (--est); "
+                    "it cannot change over MAVLink")
         current = dict(self.params)
         prospective = {**current, name: value}
         rate = self.options.rate_hz
@@ -424,7 +516,16 @@ class FlightLoop:
         disarmed rebuilds it (nothing learned is lost that a disarm would not reset anyway)."""
         values = dict(values)
         values["LOOP_RATE_HZ"] = float(self.options.rate_hz)
+        changed = {k for k, v in values.items() if self.params.get(k) != v}
         self.params = values
+        estimation = {k for k in changed if k.startswith(("EKF2_", "EST_"))}
+        if estimation:
+            from flightctl.param_decls import default_params
+            decls = default_params()
+            rebuild = any(decls.decl(k).reboot_required for k in estimation)
+            self.state_source.apply_params(values, rebuild=rebuild and not self.modes.armed)
+            if rebuild and not self.modes.armed:
+                self._event("estimator restarted with the new parameters (it aligns again)")
         self.guard.params = self.params
         self.land.apply_params(self.params)
         if self.controller is None:
@@ -544,11 +645,13 @@ class FlightLoop:
                 if self.modes.in_failsafe:
                     timeout = min(timeout, max(self._next_failsafe_s - now, 0.0))
                 timeout, spin = self._wait_plan(now, timeout)
-                samples = transport.receive(timeout, spin, self.last_time_usec)
-                if samples:
-                    newest = self._newest_accepted(samples)
-                    if newest is not None:
-                        self._act(*newest)
+                items = transport.receive(timeout, spin, self.last_time_usec)
+                if items:
+                    samples = self._states(items)
+                    if samples:
+                        newest = self._newest_accepted(samples)
+                        if newest is not None:
+                            self._act(*newest)
                 self._watchdogs(clock())
                 if self.gcs is not None:
                     self._service_gcs()
@@ -559,14 +662,16 @@ class FlightLoop:
         return self.summary()
 
     def _run_synchronous(self) -> dict:
-        receive, clock, watchdogs = self.transport.receive, self._clock, self._watchdogs
+        receive, clock, watchdogs, states = self.transport.receive, self._clock, self._watchdogs, self._states
         try:
             while not self.done:
-                samples = receive(0.0, 0.0, self.last_time_usec)
-                if samples:
-                    newest = self._newest_accepted(samples)
-                    if newest is not None:
-                        self._act(*newest)
+                items = receive(0.0, 0.0, self.last_time_usec)
+                if items:
+                    samples = states(items)
+                    if samples:
+                        newest = self._newest_accepted(samples)
+                        if newest is not None:
+                            self._act(*newest)
                 watchdogs(clock())
         except LinkClosedError as exc:
             self._finish("link_closed", f"vehicle link closed: {exc}")
@@ -607,19 +712,30 @@ class FlightLoop:
         rejected = dict(self.guard.rejected)
         for reason, count in counters.get("unusable", {}).items():
             rejected[reason] = rejected.get(reason, 0) + count
+        truth = self.truth_score.summary()
+        own_rmse = math.sqrt(self.sum_sq_position / n) if n else None
+        estimated = self.state_source.name == "ekf"
         return {
             "end": self.end or "completed",
             "end_message": self.end_message,
             "mode": str(self.modes.mode),
             "mode_history": [[str(old), str(new), reason] for old, new, reason in self.modes.history],
-            "rmse_position": math.sqrt(self.sum_sq_position / n) if n else None,
+            # against the truth when the state is our estimate and the simulator sends the truth;
+            # else what the loop flew on (HIL_STATE_QUATERNION's 1e-7 deg is 1.1 cm: coarser than an
+            # ODOMETRY flight's own float32 figure)
+            "rmse_position": truth["rmse_position"] if estimated and truth and truth["scored_steps"] else own_rmse,
+            "rmse_position_flown": own_rmse,
+            "estimation_error": truth["estimation_error"] if truth else None,
+            "truth": truth,
+            "estimator": self.state_source.status() or None,
+            "unanswered_without_state": self.unanswered_without_state,
             "rmse_xi": math.sqrt(self.sum_sq_xi / n) if n else None,
             "max_position_error": math.sqrt(self.max_position_error) if n else None,
             "scored_steps": n,
             "limit_problems": self.limit_problems(),
             "duration_s": 0.0 if self.last_time_usec is None else (self.last_time_usec - self.t0_usec) * 1e-6,
             "steps": self.stats.steps,
-            "state_source": self.source,
+            "state_source": self.source or self.state_source.name,
             "saturation_fraction": self.saturated_steps / n if n else None,
             "loop": {"rate_hz": self.stats.rate_hz(), "control_rate_hz": self.options.rate_hz,
                      "lockstep": self.transport.lockstep,

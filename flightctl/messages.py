@@ -14,6 +14,8 @@ from flightctl import frames
 from flightctl.control.types import Measurement
 
 MAV_FRAME_LOCAL_NED = 1
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAVLINK_MSG_ID_HIL_STATE_QUATERNION = 115
 MAV_FRAME_BODY_FRD = 12
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
@@ -34,7 +36,7 @@ AUTO_MODE_FLAGS = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 4 | 8 | 16
 class StateSample:
     time_usec: int
     measurement: Measurement
-    source: str  # "odometry" or "hil_state"
+    source: str  # "odometry", "ekf" or "truth"
 
 
 def _finite(values) -> bool:
@@ -55,19 +57,6 @@ def sample_from_odometry(msg) -> StateSample | None:
     return StateSample(msg.time_usec, Measurement(
         frames.vec_ned_to_nwu(position_ned), frames.vec_ned_to_nwu(velocity_ned),
         frames.quat_ned_to_nwu(q_ned), frames.rates_frd_to_flu(rates_frd)), "odometry")
-
-
-def sample_from_hil(state_msg, sensor_msg, home=frames.PX4_SITL_HOME) -> StateSample | None:
-    """The fallback: HIL_STATE_QUATERNION's pose and velocity, HIL_SENSOR's gyro and clock."""
-    q_ned = tuple(state_msg.attitude_quaternion)
-    position_ned = frames.global_int_to_ned(state_msg.lat, state_msg.lon, state_msg.alt, home)
-    velocity_ned = tuple(frames.cmps_to_mps(v) for v in (state_msg.vx, state_msg.vy, state_msg.vz))
-    rates_frd = (sensor_msg.xgyro, sensor_msg.ygyro, sensor_msg.zgyro)
-    if not _finite(q_ned + position_ned + velocity_ned + rates_frd):
-        return None
-    return StateSample(sensor_msg.time_usec, Measurement(
-        frames.vec_ned_to_nwu(position_ned), frames.vec_ned_to_nwu(velocity_ned),
-        frames.quat_ned_to_nwu(q_ned), frames.rates_frd_to_flu(rates_frd)), "hil_state")
 
 
 def heartbeat_fields(mode, armed: bool) -> tuple[int, int, int, int, int]:

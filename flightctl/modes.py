@@ -105,6 +105,7 @@ class Facts:
     not_level_or_still: str = ""     # why the vehicle is not level and still ("" if it is)
     param_problems: list = field(default_factory=list)
     fresh_limit_s: float = 1.0       # FS_STATE_T
+    estimator_problem: str = ""      # why the state estimate is not fit to fly on ("" if it is)
 
 
 def tilt_rad(quaternion) -> float:
@@ -181,6 +182,8 @@ def arming_refusal(facts: Facts) -> str:
         return "refusing to arm: not landed (the land detector says the vehicle moves or flies)"
     if facts.param_problems:
         return "parameters: " + "; ".join(facts.param_problems)
+    if facts.estimator_problem:
+        return f"estimator: {facts.estimator_problem}"
     return facts.not_level_or_still
 
 

@@ -3,8 +3,9 @@
 :class:`MavlinkVehicle` is the transport :class:`flightctl.loop.FlightLoop` flies over a
 :class:`flightctl.link.MavLink` (flightctl.transport states the contract; the in-process harness
 has the other one).  It dispatches each received batch by type (one reader, docs/mavlink.md),
-turns ODOMETRY (or HIL_STATE_QUATERNION + HIL_SENSOR) into state samples and drops samples that
-are not newer than the last one acted on (``stale_samples``); the flight loop guards the rest.  It
+reads every state message with :class:`flightctl.sensor_input.SimulatorMessages` (the reader the
+in-process transport shares) and drops step items that are not newer than the last one answered
+(``stale_samples``); the flight loop's state source and guard take the rest.  It
 sends one POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS datagram per step and remembers it: a
 lockstep sample that comes again well after the answer (the answer was lost, the simulator re-sent
 the sample) is answered again with the same datagram (``resent_answers``), never re-computed.
@@ -17,23 +18,39 @@ import time
 from typing import Callable, Optional
 
 from flightctl import messages
+from flightctl.messages import StateSample
+from flightctl.sensor_input import SensorSample, SimulatorMessages, TruthSample
 
 RESEND_MIN_S = 0.025        # a repeated sample this long after our answer: the answer was lost
 
 
 class MavlinkVehicle:
     """A vehicle (simulator) on ``link``; ``vehicle_alive()`` (optional) returns why the vehicle
-    is gone (a bundled simulator exited) or None."""
+    is gone (a bundled simulator exited) or None.  ``step_kind`` is what steps the flight: the
+    :mod:`flightctl.sensor_input` item the state source flies on ("sensors": HIL_SENSOR for the
+    estimator, "odometry": ODOMETRY, "truth": HIL_STATE_QUATERNION); truth items always come along
+    (they score the flight)."""
 
-    def __init__(self, link, lockstep: bool, vehicle_alive: Optional[Callable[[], Optional[str]]] = None):
+    STEP_ITEMS = {"sensors": SensorSample, "odometry": StateSample, "truth": TruthSample}
+
+    def __init__(self, link, lockstep: bool, vehicle_alive: Optional[Callable[[], Optional[str]]] = None,
+                 step_kind: str = "odometry"):
         self.link, self.lockstep = link, lockstep
         self.realtime = not lockstep
         self._vehicle_alive = vehicle_alive
-        self.odometry_seen = False
+        self.set_step_kind(step_kind)
+        self.input = SimulatorMessages()
         self.stale_samples = self.resent_answers = 0
-        self.unusable = {"unsupported_frame": 0, "non_finite": 0}  # samples that could not be read
-        self._last_hil_state = None
         self._last_answer = None  # (time_usec, sent monotonic s, messages)
+        self._asked_truth = False
+
+    def set_step_kind(self, step_kind: str) -> None:
+        """What steps the flight (the flight loop says, from its state source)."""
+        self.step_type = self.STEP_ITEMS[step_kind]
+
+    @property
+    def unusable(self) -> dict:
+        return self.input.unusable
 
     # --- clocks ---------------------------------------------------------------------------------
     clock = staticmethod(time.monotonic)       # the watchdogs' clock, s
@@ -45,42 +62,48 @@ class MavlinkVehicle:
     def vehicle_gone(self) -> Optional[str]:
         return self._vehicle_alive() if self._vehicle_alive is not None else None
 
+    def arrivals(self) -> str:
+        """What the simulator has sent so far (sensor_input.SimulatorMessages.report)."""
+        return self.input.report()
+
     # --- in -------------------------------------------------------------------------------------
     def receive(self, timeout: float, spin: float, last_time_usec):
-        """Poll the link; the state samples newer than ``last_time_usec``, in arrival order, each
-        with its receipt stamp (monotonic ns).  Samples that cannot be read are counted by reason in
-        ``unusable`` (the loop's guard counts what it rejects)."""
+        """Poll the link; the items newer than the last one answered (step items) and every truth
+        item, in arrival order, each with its receipt stamp (monotonic ns).  What cannot be read is
+        counted by reason in ``unusable`` (the loop's guard counts what it rejects)."""
         received = self.link.poll(timeout, spin)
         if not received:
             return ()
-        samples = []
+        if not self._asked_truth:
+            self._ask_for_truth()
+        feed, step_type = self.input.feed, self.step_type
+        last = self._last_answer[0] if self._last_answer is not None else last_time_usec
+        items = []
         for msg, t_ns in received:
-            kind = msg.get_type()
-            if kind == "ODOMETRY":
-                self.odometry_seen = True
-                sample = messages.sample_from_odometry(msg)
-            elif kind == "HIL_STATE_QUATERNION":
-                self._last_hil_state = msg
+            item = feed(msg)
+            if item is None:
                 continue
-            elif kind == "HIL_SENSOR" and not self.odometry_seen and self._last_hil_state is not None:
-                sample = messages.sample_from_hil(self._last_hil_state, msg)
-            else:
-                continue
-            if sample is None:
-                self.unusable["unsupported_frame" if kind == "ODOMETRY" and msg.frame_id != messages.MAV_FRAME_LOCAL_NED
-                              else "non_finite"] += 1
-                continue
-            if last_time_usec is not None and sample.time_usec <= last_time_usec:
-                self._not_newer(sample, t_ns)
-                continue
-            if samples and sample.time_usec <= samples[-1][0].time_usec:
-                self.stale_samples += 1
-                continue
-            samples.append((sample, t_ns))
-        return samples
+            if type(item) is step_type:
+                if last is not None and item.time_usec <= last:
+                    self._not_newer(item, t_ns)
+                    continue
+                if items and any(type(i) is step_type and i.time_usec >= item.time_usec for i, _ in items):
+                    self.stale_samples += 1
+                    continue
+            elif type(item) is not TruthSample:
+                continue  # not what this flight steps on (ODOMETRY beside raw sensors, say)
+            items.append((item, t_ns))
+        return items
+
+    def _ask_for_truth(self) -> None:
+        """HIL_STATE_QUATERNION every sample, as PX4 asks for it (jMAVSim sends it only on request)."""
+        self._asked_truth = True
+        mav = self.link.mav
+        self.link.send(mav.command_long_encode(0, 0, messages.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               messages.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 0, 0, 0, 0, 0, 0))
 
     def _not_newer(self, sample, t_ns: int) -> None:
-        """A sample not newer than the last acted on: stale, or a lockstep re-send of it."""
+        """A sample not newer than the last answered: stale, or a lockstep re-send of it."""
         last = self._last_answer
         if (self.lockstep and last is not None and sample.time_usec == last[0]
                 and t_ns * 1e-9 - last[1] > RESEND_MIN_S):
@@ -117,4 +140,5 @@ class MavlinkVehicle:
 
     def counters(self) -> dict:
         return {"stale_samples": self.stale_samples, "resent_answers": self.resent_answers,
-                "unusable": dict(self.unusable), "dropped_packets": dict(self.link.dropped)}
+                "unusable": {k: v for k, v in self.unusable.items() if v or k in ("non_finite", "unsupported_frame")},
+                "dropped_packets": dict(self.link.dropped), "arrivals": self.input.report()}

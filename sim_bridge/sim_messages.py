@@ -16,7 +16,7 @@ from flightctl.frames import (PX4_SITL_HOME, Home, course_over_ground_cdeg, grou
                               ned_to_body_frd, ned_to_geodetic, ned_to_global_int, quat_nwu_to_ned,
                               rates_flu_to_frd, vec_flu_to_frd, vec_mps_to_cmps, vec_nwu_to_ned)
 from flightctl.link import mavlink
-from flightctl.rotations import mat_vec, quat_to_matrix
+from flightctl.rotations import mat_t_vec, mat_vec, quat_to_matrix
 
 from .raw_sensors import RawSensors, raw_spec_from_params
 
@@ -151,6 +151,7 @@ class SampleComposer:
     def __init__(self, mav, sim, sample_period_us: float, home: Home = PX4_SITL_HOME, utc_start_us: int = 0):
         p = sim.params
         self.mav, self.sim, self.home, self.utc_start_us = mav, sim, home, int(utc_start_us)
+        self.sample_period_us = float(sample_period_us)
         self.odometry = bool(int(p.get("SIM_ODOM_EN", 1)))
         self.gps_period_us = 1e6 / float(p.get("SIM_GPS_RATE", 10.0))
         self._next_gps_us = None
@@ -189,6 +190,11 @@ class SampleComposer:
             return msgs
         plant = sim.plant
         specific_force = plant.specific_force_body(sim.wind_now)
+        contact_dv = plant.take_contact_dv()
+        if contact_dv != (0.0, 0.0, 0.0):  # a touchdown in this sample period: the IMU's spike
+            impulse = mat_t_vec(quat_to_matrix(plant.quaternion), contact_dv)
+            period_s = self.sample_period_us * 1e-6
+            specific_force = tuple(f + d / period_s for f, d in zip(specific_force, impulse))
         q_ned = quat_nwu_to_ned(plant.quaternion)
         position_ned = vec_nwu_to_ned(plant.position)
         velocity_ned = vec_nwu_to_ned(plant.velocity)

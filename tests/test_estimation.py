@@ -82,7 +82,7 @@ def test_declarations_use_px4_names_and_defaults():
     for name, value in PX4_DEFAULTS.items():
         assert ps[name] == value, name
     # the stated departures
-    assert ps["EKF2_HGT_REF"] == 0 and ps.decl("EKF2_HGT_REF").max == 1
+    assert ps["EKF2_HGT_REF"] == 1 and ps.decl("EKF2_HGT_REF").max == 1
     assert ps["EKF2_MAG_DECL"] == pytest.approx(3.2, abs=1e-3)
     assert ps["EST_SOURCE"] == 0 and (ps.decl("EST_SOURCE").min, ps.decl("EST_SOURCE").max) == (0, 2)
     assert ps.decl("EKF2_GPS_DELAY").reboot_required
@@ -613,7 +613,8 @@ def test_reset_forgets_everything_but_the_counters():
 
 GAZEBO_GPS = GpsSpec(pos_sd=0.0028, pos_tau=0.24, vert_sd=0.0056, white_sd=0.0, vel_sd=0.0126)
 BRIEF_GPS = GpsSpec(pos_sd=0.5, pos_tau=10.0)  # 0.5 m per axis (0.75 m vertical), 10 s, + 0.05 m white
-TUNED = {"EKF2_BARO_NOISE": 0.15}  # the barometer as it is (0.1 m); everything else PX4's defaults
+TUNED = {"EKF2_BARO_NOISE": 0.15, "EKF2_HGT_REF": 0}  # the barometer as it is (0.1 m), as the height
+# reference (the other choice, GPS, is test_gps_as_the_height_reference's); everything else PX4's defaults
 
 
 def realistic(seed: int, gps: GpsSpec, yaw_amp: float = 0.0, skip: float = 0.0) -> dict:
@@ -698,7 +699,7 @@ def test_gps_as_the_height_reference(values, vertical, horizontal):
     0.032 m vertical and 0.019 m horizontal.  Without a barometer (EKF2_BARO_CTRL 0) GPS height
     becomes the reference by itself (0.115 m)."""
     sc = Scenario(Flight(), 84.0, seed=1, gps=GAZEBO_GPS)
-    _, rec = run(sc, **TUNED, **values)
+    _, rec = run(sc, **{**TUNED, **values})
     r = rec.window(sc.motion.circle_start).p95()
     assert r["vertical"] <= vertical and r["horizontal_abs"] <= horizontal
 

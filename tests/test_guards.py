@@ -103,9 +103,10 @@ class FakeGcs:
 
 
 def paper_params(**overrides):
+    """The paper's parameters, flying the fake vehicle's ODOMETRY (EST_SOURCE 1)."""
     p = default_params()
     p.load("params/paper.params")
-    p.update(overrides)
+    p.update({"EST_SOURCE": 1, **overrides})
     return p.as_dict()
 
 

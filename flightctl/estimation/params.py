@@ -5,9 +5,9 @@ Names, meanings, units, defaults and ranges are PX4 v1.15's EKF2_ parameters
 (src/modules/ekf2/module.yaml and params_volatile.yaml) wherever ours means the same thing, so a
 PX4 tuning carries over.  Where we depart, the declaration says so:
 
-- ``EKF2_HGT_REF`` defaults to 0 (barometer) where PX4 defaults to 1 (GPS), and offers only 0 and 1:
-  a GPS height reference follows the receiver's slowly wandering vertical error (0.3-1.5 m on a
-  single-frequency receiver), a barometer only its drift; our flights are minutes long.
+- ``EKF2_HGT_REF`` offers only 0 (barometer) and 1 (GPS, PX4's default and ours): PX4's 2 (range)
+  and 3 (vision) have no sensor here.  On a receiver whose vertical error wanders metres, 0 is the
+  better choice; on Gazebo-class GPS (sim_bridge's raw sensors) GPS height is.
 - ``EKF2_MAG_DECL`` defaults to the declination of the project's Earth field
   (flightctl.atmosphere, 3.2 deg east at PX4 SITL's home) where PX4 defaults to 0: PX4 replaces its
   parameter by the World Magnetic Model at the first GPS fix (EKF2_DECL_TYPE), and we have no WMM
@@ -102,10 +102,11 @@ EST_DECLARATIONS: tuple[Param, ...] = (
     _int("EKF2_GPS_CTRL", 7, 0, 7, "-", "GNSS sensor aiding: bit 0 lat/lon, 1 altitude, 2 3-D velocity",
          "PX4's bit 3 (dual-antenna heading) is not supported."),
     _int("EKF2_BARO_CTRL", 1, 0, 1, "-", "Barometric sensor height aiding"),
-    _int("EKF2_HGT_REF", 0, 0, 1, "-", "Height reference: 0 barometer, 1 GPS (PX4 default 1)",
-         "The other height sensor is fused with an offset state (EST_HGT_B_NSD).  PX4 defaults to GPS; we to"
-         " the barometer, whose drift over a flight of minutes is far below a GPS receiver's slowly"
-         " wandering vertical error.  PX4's 2 (range) and 3 (vision) are not supported.", reboot=True),
+    _int("EKF2_HGT_REF", 1, 0, 1, "-", "Height reference: 0 barometer, 1 GPS (PX4's default)",
+         "The other height sensor is fused with an offset state (EST_HGT_B_NSD).  A GPS whose vertical"
+         " error wanders metres (a single-frequency receiver) is better served by 0, the barometer, whose"
+         " drift over minutes is centimetres.  PX4's 2 (range) and 3 (vision) are not supported.",
+         reboot=True),
     _real("EKF2_MAG_DECL", PROJECT_DECLINATION_DEG, -180.0, 180.0, "deg", "Magnetic declination (east positive)",
           "PX4 defaults to 0 and looks the World Magnetic Model up at the first fix (EKF2_DECL_TYPE); we have no"
           " WMM, so the default is the declination of the project's Earth field (flightctl.atmosphere, PX4"

@@ -27,6 +27,7 @@ from flightctl.missions import TAKEOFF_TIME_S
 from flightctl.modes import SCORED
 from flightctl.param_decls import default_params
 from flightctl.rotations import quat_to_euler
+from flightctl.state_source import SOURCES
 
 from ..param_decls import default_sim_params
 from ..simulation import STARTS, Simulation, control_divider, initial_state
@@ -34,7 +35,8 @@ from .transport import InProcessVehicle
 
 DIVERGENCE_POSITION_ERROR_M = 5.0
 CONTROLLERS = ("ndo", "px4_pid")
-AFTER_MISSION_S = 30.0  # without a duration, the simulation ends this long after the mission (a hold never ends)
+AFTER_MISSION_S = 30.0
+ESTIMATOR_READY_S = 20.0  # an estimated flight first aligns and passes its GPS checks (EKF2_REQ_GPS_H 10 s)  # without a duration, the simulation ends this long after the mission (a hold never ends)
 
 
 def make_controller(kind, controller_params: dict, px4_gains: str = "tuned"):
@@ -96,7 +98,7 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
                duration: float | None = None, record: bool = False, start: str = "air",
                progress=None, wind_options: dict | None = None,
                initial_offset=None, controller="ndo", px4_gains: str = "tuned", observers=(),
-               then: str = "hold") -> FlightResult:
+               then: str = "hold", state_source: str | None = None) -> FlightResult:
     """Fly the mission ``trajectory`` with the controller of ``controller_params`` on the
     simulator of ``sim_params`` through flightctl's flight loop, and score it (eq 36 RMSE of
     position and of xi over the flight, of the true plant state against the references).
@@ -106,7 +108,10 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     after that long; None flies until the flight loop ends the flight (a mission that ends on the
     ground lands and disarms), at most AFTER_MISSION_S after the mission (one that ends in the
     air holds).  The scores are over the planned flight (takeoff and mission), as flightctl's.
-    ``then``: what a mission ending in the air does ("hold" or "land").  ``controller``:
+    ``then``: what a mission ending in the air does ("hold" or "land").  ``state_source``: what the
+    flight loop flies on (EST_SOURCE): None picks "ekf" (our estimator) with the raw sensors
+    (SIM_RAW_EN 1; it aligns at rest, so the flight starts on the ground) and "odometry" (the
+    simulation's measurement, as ODOMETRY carries it) otherwise.  ``controller``:
     "ndo" (default), "px4_pid" (with the gain preset ``px4_gains``) or a factory, see
     :func:`make_controller`.  ``wind_options`` go to the wind model of ``SIM_WIND``
     (:func:`sim_bridge.wind.make_wind`); ``initial_offset`` (m, NWU) is added to the trim start's
@@ -121,6 +126,15 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     translational_divider(rate, controller_params["TRN_RATE_HZ"])  # refused before any flight
     if duration is not None and not duration > 0.0:
         raise ValueError(f"duration must be > 0 s, not {duration!r}")
+    raw = bool(int(sim_params.get("SIM_RAW_EN", 0)))
+    state_source = state_source or ("ekf" if raw else "odometry")
+    if state_source not in SOURCES:
+        raise ValueError(f"state_source must be one of {', '.join(SOURCES)}, not {state_source!r}")
+    if state_source == "ekf" and not raw:
+        raise ValueError("the estimator flies on the raw sensors: set SIM_RAW_EN 1 (sensor preset raw)")
+    if state_source == "ekf" and start != "ground":
+        raise ValueError("an estimated flight starts on the ground (the estimator aligns at rest): start='ground'")
+    controller_params["EST_SOURCE"] = SOURCES.index(state_source)
     initial = initial_state(start, trajectory.sample(0.0))
     if initial_offset is not None and start == "air":
         initial[0:3] = [p + float(d) for p, d in zip(initial[0:3], initial_offset, strict=True)]
@@ -128,7 +142,8 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     divider = control_divider(1.0 / sim.dt, rate)
     dt = divider * sim.dt
     if duration is None:
-        duration = trajectory.duration + (TAKEOFF_TIME_S if start == "ground" else 0.0) + AFTER_MISSION_S
+        duration = (trajectory.duration + (TAKEOFF_TIME_S if start == "ground" else 0.0) + AFTER_MISSION_S
+                    + (ESTIMATOR_READY_S if state_source == "ekf" else 0.0))
     n_samples = int(round(duration / dt))
     transport = InProcessVehicle(sim, divider, n_samples, progress=progress)
     score = _TruthScore(transport, controller_params, record)

@@ -10,6 +10,12 @@ next ``divider`` physics steps.  Samples are rounded as ODOMETRY's float32 field
 HIL_ACTUATOR_CONTROLS' float32 controls (decoded as the endpoint decodes them), so a flight here
 equals the same flight in lockstep over MAVLink, number for number.  No sockets; the clock is the simulated time.
 
+With the raw sensors (SIM_RAW_EN 1: ``--sensors raw``) each sample is the messages sim_bridge's
+endpoint would send (its SampleComposer: HIL_STATE_QUATERNION, HIL_GPS when a delayed fix is
+due, HIL_SENSOR), packed and decoded as on the wire and read by flightctl's own reader
+(flightctl.sensor_input.SimulatorMessages), so the estimator flies here on the very numbers it
+gets over MAVLink; ``receive`` then hands out the sample's sensor and truth items, once.
+
 The simulation ends after ``n_samples`` commanded samples (None: when the flight loop ends) or when
 :meth:`close` is called (the harness does on divergence): the next :meth:`receive` raises
 LinkClosedError, as a simulator that closes the link.
@@ -26,7 +32,11 @@ from flightctl.link import LinkClosedError
 from flightctl.messages import StateSample
 from flightctl.rotations import mat_t_vec, mat_vec, quat_to_matrix
 
-from ..sim_messages import ARMED, decode_controls
+from flightctl.frames import PX4_SITL_HOME, Home
+from flightctl.link import mavlink
+from flightctl.sensor_input import SimulatorMessages
+
+from ..sim_messages import ARMED, SampleComposer, decode_controls
 from ..simulation import Simulation
 
 _F32x13 = struct.Struct("<13f")
@@ -42,9 +52,16 @@ class InProcessVehicle:
     synchronous = True   # a sample is always ready: the flight loop never waits (flightctl.loop)
 
     def __init__(self, sim: Simulation, divider: int, n_samples: Optional[int] = None,
-                 progress: Optional[Callable[[float, Optional[float]], None]] = None, progress_every: int = 1000):
+                 progress: Optional[Callable[[float, Optional[float]], None]] = None, progress_every: int = 1000,
+                 home: Home = PX4_SITL_HOME):
         self.sim, self.divider, self.n_samples = sim, divider, n_samples
         self.period_us = divider * sim.dt * 1e6
+        self.raw = bool(int(sim.params.get("SIM_RAW_EN", 0)))
+        if self.raw:  # the endpoint's messages, on the wire and back (module docstring)
+            self._mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+            self._wire_decoder = mavlink.MAVLink(None)
+            self._composer = SampleComposer(self._mav, sim, self.period_us, home, 0)
+            self.input = SimulatorMessages()
         self.k = 0
         self._progress, self._progress_every = progress, max(1, int(progress_every))
         self._pending = None            # the commands answering sample k
@@ -52,6 +69,7 @@ class InProcessVehicle:
         self._wire = SimpleNamespace(controls=(), mode=0)  # HIL_ACTUATOR_CONTROLS as decoded
         self._closed: Optional[str] = None
         self.stale_commands = 0
+        self._delivered = None          # raw sensors: the sample whose items were handed out
         self.saturated = 0              # answered samples with an armed rotor at 0 or 1 (as the endpoint counts)
         step = sim.freewheel_step       # the endpoint's freewheeling start: one period, then sample 1
         for _ in range(divider):
@@ -79,6 +97,16 @@ class InProcessVehicle:
     def sample_us(self, k: int) -> int:
         return int(round(k * self.period_us))
 
+    def _build_raw(self):
+        """Sample k's items (sensor and truth) as flightctl reads them off the wire."""
+        mav, decode, feed = self._mav, self._wire_decoder.decode, self.input.feed
+        items = []
+        for msg in self._composer.messages(int(round(self.k * self.period_us))):
+            item = feed(decode(bytearray(msg.pack(mav))))
+            if item is not None:
+                items.append(item)
+        return items
+
     def _build(self):
         """Sample k as flightctl reads it from ODOMETRY: position, quaternion, body velocity and
         rates rounded to float32 as the message carries them, the velocity rotated back with the
@@ -86,6 +114,8 @@ class InProcessVehicle:
         flipped (exact in floating point, and float32 rounding is symmetric), so this is bit for
         bit what flightctl.messages.sample_from_odometry makes of the ODOMETRY sim_bridge sends
         (tests/test_inprocess.py holds the two equal); it skips the wire's two frame flips."""
+        if self.raw:
+            return self._build_raw()
         position, velocity, q, rates = self.sim.measure()
         v_body = mat_t_vec(quat_to_matrix(q), velocity)            # ODOMETRY's child-frame velocity
         f = _F32x13.unpack(_F32x13.pack(*position, *q, *v_body, *rates))
@@ -110,6 +140,12 @@ class InProcessVehicle:
         sample = self._sample
         if sample is None:
             raise LinkClosedError(f"simulation ended after {self.n_samples} samples")
+        if self.raw:  # each sample's items once: a second read would feed the estimator twice
+            if self._delivered == self.k:
+                return ()
+            self._delivered = self.k
+            t_ns = time.monotonic_ns()
+            return [(item, t_ns) for item in sample]
         if last_time_usec is not None and sample.time_usec <= last_time_usec:
             return ()  # answered already (the loop sends one answer per sample)
         return ((sample, time.monotonic_ns()),)
@@ -122,7 +158,8 @@ class InProcessVehicle:
         """Taken when it answers the current sample (as the lockstep endpoint takes it), else
         counted stale; float32 and decoded exactly as HIL_ACTUATOR_CONTROLS."""
         sample = self._sample
-        if self._pending is not None or sample is None or time_usec != sample.time_usec:
+        sample_us = int(round(self.k * self.period_us))
+        if self._pending is not None or sample is None or time_usec != sample_us:
             self.stale_commands += 1
             return
         controls = _F32x4.unpack(_F32x4.pack(*commands))
@@ -142,5 +179,9 @@ class InProcessVehicle:
         pass
 
     def counters(self) -> dict:
-        return {"stale_samples": 0, "resent_answers": 0, "stale_commands": self.stale_commands,
-                "dropped_packets": {}}
+        out = {"stale_samples": 0, "resent_answers": 0, "stale_commands": self.stale_commands,
+               "dropped_packets": {}}
+        if self.raw:
+            out["unusable"] = {k: v for k, v in self.input.unusable.items() if v}
+            out["arrivals"] = self.input.report()
+        return out

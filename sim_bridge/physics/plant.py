@@ -11,7 +11,9 @@ from dataclasses import dataclass
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.geometry import rotor_command
 from flightctl.rotations import Vec3, euler_rates_to_body_rates, euler_to_quat, mat_t_vec, \
-    quat_to_euler, quat_to_matrix
+    quat_conjugate, quat_multiply, quat_normalize, quat_to_euler, quat_to_matrix
+
+SETTLE_RATE_RADPS = 2.0  # a vehicle resting tilted on flat ground tips onto its legs this fast
 
 from .aero import aerodynamic_disturbance
 from .rigid_body import ZERO6, rk4_step, state_derivative
@@ -32,6 +34,29 @@ def trim_state(position: Vec3, velocity: Vec3, euler: Vec3, euler_rates: Vec3 = 
     return [*position, *velocity, *q, *rates]
 
 
+def _settle(state, dt: float) -> list[float]:
+    """One step of a vehicle resting on flat ground: tilted, it tips towards level about the tilt
+    axis at SETTLE_RATE_RADPS, the body rates saying so (a gyro sees the rotation); level, it rests
+    with zero rates."""
+    q = state[6:10]
+    _, _, psi = quat_to_euler(q)
+    q_err = quat_multiply(quat_conjugate(q), euler_to_quat(0.0, 0.0, psi))  # body -> level, in the body
+    w, x, y, z = q_err if q_err[0] >= 0.0 else tuple(-c for c in q_err)
+    half_sin = math.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * math.atan2(half_sin, w)
+    if angle < 1e-9:
+        if state[10] == state[11] == state[12] == 0.0:
+            return state
+        return [*state[0:10], 0.0, 0.0, 0.0]
+    step = min(angle, SETTLE_RATE_RADPS * dt)
+    axis = (x / half_sin, y / half_sin, z / half_sin)
+    s_half = math.sin(0.5 * step)
+    q_new = quat_normalize(quat_multiply(q, (math.cos(0.5 * step), axis[0] * s_half, axis[1] * s_half,
+                                             axis[2] * s_half)))
+    rate = step / dt
+    return [*state[0:6], *q_new, axis[0] * rate, axis[1] * rate, axis[2] * rate]
+
+
 def _motor_command(u: float) -> float:
     """A rotor command clamped to [0, 1]; a NaN becomes 0 (never reaches the physics)."""
     if not math.isfinite(u) or u <= 0.0:
@@ -47,6 +72,7 @@ class Plant:
         self.aero_on = aero_on
         self.state = list(state) if state is not None else trim_state((0.0, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3)
         self.time = 0.0
+        self.contact_dv: Vec3 = (0.0, 0.0, 0.0)  # world velocity change of contacts since take_contact_dv()
         if vehicle.rotor_speed_curve:
             hover = vehicle.rotor_speed_for_thrust(vehicle.mass * GRAVITY_MPS2 / 4.0)
         else:
@@ -106,17 +132,21 @@ class Plant:
         state = self.state
         if self.on_ground:
             deriv = state_derivative(state, thrusts, wind_world, self.vehicle, ZERO6, self.aero_on)
-            if deriv[5] <= 0.0:  # thrust cannot lift it: resting on the ground is a steady state
+            if deriv[5] <= 0.0:  # thrust cannot lift it: resting on the ground (settling level)
+                self.state = _settle(state, dt)
                 self.time += dt
                 self.steps += 1
-                return state
+                return self.state
             self.on_ground = False
         new = rk4_step(state, thrusts, wind_world, self.vehicle, dt, accel_noise, self.aero_on)
         if new[2] < 0.0:  # ground contact: the vehicle cannot sink below z = 0
             if self.touchdown is None:
                 self.touchdown = Touchdown(self.time + dt, -new[5], math.hypot(new[3], new[4]))
-            _, _, psi = quat_to_euler(new[6:10])
-            new = trim_state((new[0], new[1], 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, psi))
+            # an inelastic contact: it stops (velocity and rates to zero) where it is; the attitude
+            # stays continuous, so what the gyro integrates is the attitude (no jump to level)
+            dv = self.contact_dv
+            self.contact_dv = (dv[0] - new[3], dv[1] - new[4], dv[2] - new[5])  # what the stop took away
+            new = [new[0], new[1], 0.0, 0.0, 0.0, 0.0, *new[6:10], 0.0, 0.0, 0.0]
             self.on_ground = True
         self.state = new
         self.time += dt
@@ -146,6 +176,13 @@ class Plant:
             return mat_t_vec(quat_to_matrix(self.quaternion), (0.0, 0.0, GRAVITY_MPS2))
         d = state_derivative(self.state, self.thrusts(), wind_world, self.vehicle, ZERO6, self.aero_on)
         return mat_t_vec(quat_to_matrix(self.quaternion), (d[3], d[4], d[5] + GRAVITY_MPS2))
+
+    def take_contact_dv(self) -> Vec3:
+        """The world-frame velocity change (m/s) the ground contacts imposed since the last call,
+        and reset: an accelerometer averaging over its sample period sees it as a specific force
+        (an instantaneous stop in the physics is a spike in the IMU, not nothing)."""
+        dv, self.contact_dv = self.contact_dv, (0.0, 0.0, 0.0)
+        return dv
 
     def disturbance(self, wind_world: Vec3 = (0.0, 0.0, 0.0)) -> tuple[Vec3, Vec3]:
         """The true lumped f_D, tau_D (body FLU) at the current state, for plots and tests."""
