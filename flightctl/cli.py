@@ -32,6 +32,7 @@ from collections import deque
 from pathlib import Path
 
 from flightctl import cli_args
+from flightctl.state_source import SOURCES
 from flightctl.cli_args import UsageError
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
@@ -60,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="when a mission ends in the air: hold at its last point (default, as PX4) or land")
     ap.add_argument("--duration", type=cli_args.positive, metavar="S", help="fly only the first S seconds of the mission, then land")
     ap.add_argument("--frame", choices=("plus", "x"), help="rotor geometry and wire order (default: MOT_FRAME)")
+    ap.add_argument("--est", choices=SOURCES, help="state source (EST_SOURCE; default ekf): ekf, our estimator on"
+                    " HIL_SENSOR + HIL_GPS; odometry, an external estimator's ODOMETRY; truth, the simulator's"
+                    " HIL_STATE_QUATERNION (diagnosis only)")
     ap.add_argument("--gcs", type=cli_args.port_or_zero, default=14551, metavar="PORT", help="ground-station UDP port (default 14551, 0 = off)")
     ap.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address the ground-station port binds (default 127.0.0.1)")
     ap.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing on the ground-station port (and, with --with-sim,"
@@ -77,7 +81,7 @@ class BundledSim:
     """The bundled sim_bridge, started where the mission starts; its stderr is relayed line by
     line (the last lines are kept: a failed start is reported with sim_bridge's own message)."""
 
-    def __init__(self, args, rate: float):
+    def __init__(self, args, rate: float, source: str):
         cmd = [sys.executable, "-m", "sim_bridge.cli"]
         cmd += ["--udp", str(args.udp)] if args.udp is not None else ["--tcp", str(args.tcp[1])]
         cmd += ["--rate", f"{rate:g}", "--duration", "0"]  # flightctl ends the simulation
@@ -94,7 +98,13 @@ class BundledSim:
             cmd.append("--quiet")
         if args.signing_key:
             cmd += ["--signing-key", args.signing_key]
-        cmd += [a for a in args.sim_args if a != "--"]
+        extra = [a for a in args.sim_args if a != "--"]
+        if source == "ekf":  # the estimator eats raw sensors and aligns at rest: a ground start
+            if not any(a == "--sensors" or a.startswith("--sensors=") for a in extra):
+                cmd += ["--sensors", "raw"]
+            if not any(a == "--start" or a.startswith("--start=") for a in extra):
+                cmd += ["--start", "ground"]
+        cmd += extra
         self.proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True, bufsize=1)
         self.last_lines: deque[str] = deque(maxlen=5)
         self._relay = threading.Thread(target=self._relay_stderr, daemon=True)
@@ -154,12 +164,14 @@ def _figure(value, fmt: str, unit: str = "") -> str:
 def print_summary(summary: dict) -> None:
     loop = summary["loop"]
     lat = loop["latency_us"]
-    rows = [("position RMSE [m]", _figure(summary["rmse_position"], ".5f")),
+    truth_scored = summary["state_source"] == "ekf" and summary.get("truth") and summary["truth"]["scored_steps"]
+    rows = [("position RMSE [m]", _figure(summary["rmse_position"], ".5f") + (" (true position)" if truth_scored else "")),
             ("xi RMSE", _figure(summary["rmse_xi"], ".3e")),
             ("largest error [m]", _figure(summary["max_position_error"], ".4f")),
             ("flight time [s]", f"{summary['duration_s']:.3f}"),
             ("control steps", f"{summary['steps']} ({summary['scored_steps']} of the mission, scored)"),
             ("state source", str(summary["state_source"])),
+            *(_estimation_rows(summary)),
             ("saturated steps", _figure(None if summary["saturation_fraction"] is None
                                         else 100 * summary["saturation_fraction"], ".3f", " %")),
             ("loop rate [Hz]", "-" if loop["rate_hz"] is None else f"{loop['rate_hz']:.1f}"),
@@ -178,6 +190,19 @@ def print_summary(summary: dict) -> None:
     print("\nflightctl summary")
     for name, value in rows:
         print(f"  {name:<26} {value}")
+
+
+def _estimation_rows(summary: dict) -> list:
+    """The estimate against the truth (when the simulator sent it) and what flew on it."""
+    rows = []
+    e = summary.get("estimation_error")
+    if e:
+        rows.append(("estimation error p95", f"{e['horizontal_p95_m']:.3f} m horizontal, {e['vertical_p95_m']:.3f} m "
+                     f"vertical, {e['tilt_p95_deg']:.2f} deg tilt, {e['heading_p95_deg']:.2f} deg heading"))
+        if summary["state_source"] == "ekf":
+            rows.append(("position RMSE flown [m]", _figure(summary["rmse_position_flown"], ".5f")
+                         + " (against the estimate)"))
+    return rows
 
 
 def _signing_key(args):
@@ -210,6 +235,8 @@ def prepare_flight(args):
         params.load(args.params, compid=1)
     if args.frame:
         params.set("MOT_FRAME", ("plus", "x").index(args.frame))
+    if args.est:
+        params.set("EST_SOURCE", SOURCES.index(args.est))
     if args.mission.lower() in START_RELATIVE:
         mission = AtStart(args.mission.lower(), args.duration) if args.duration else AtStart(args.mission.lower())
     else:
@@ -255,7 +282,11 @@ def fly(args) -> int:
         except (LinkError, OSError) as exc:
             print(f"flightctl: --gcs {args.gcs} --bind {args.bind}: {exc}", file=sys.stderr)
             return 2
-    sim = BundledSim(args, rate) if args.with_sim else None
+    source = SOURCES[int(params["EST_SOURCE"])]
+    if source == "truth" and not args.quiet:
+        print("flightctl: flying on the simulator's ground truth (EST_SOURCE truth): for diagnosis only,"
+              " no real vehicle has it", file=sys.stderr)
+    sim = BundledSim(args, rate, source) if args.with_sim else None
     link = gcs = log = loop = None
     signals = []
     summary = None
@@ -265,7 +296,7 @@ def fly(args) -> int:
             deadline = time.monotonic() + 10.0
             while True:  # the simulator (TCP server) may still be starting
                 try:
-                    link = MavLink.tcp_client(host, port, timeout=2.0, expected_sysid=1,
+                    link = MavLink.tcp_client(host, port, timeout=2.0, expected_sysid=None,
                                               source_system=1, source_component=1)
                     break
                 except LinkError:
@@ -273,7 +304,7 @@ def fly(args) -> int:
                         raise
                     time.sleep(0.1)
         else:
-            link = MavLink.udp_client("127.0.0.1", args.udp, expected_sysid=1, source_system=1, source_component=1)
+            link = MavLink.udp_client("127.0.0.1", args.udp, expected_sysid=None, source_system=1, source_component=1)
         if key is not None and (args.with_sim or args.sign_vehicle_link):
             link.enable_signing(key, link_id=1)
         if gcs_link is not None:

@@ -361,7 +361,7 @@ class GroundStation(GcsPort):
         landing = loop.modes.mode is Mode.LAND
         return [self.link.mav.position_target_local_ned_encode(
             self._time_ms(loop), mavlink.MAV_FRAME_LOCAL_NED,
-            messages.TARGET_TYPE_MASK_LANDING if landing else messages.TARGET_TYPE_MASK_PVA,
+            messages.TARGET_TYPE_MASK_UNSCORED if landing else messages.TARGET_TYPE_MASK_PVA,
             *position, *velocity, *acceleration, 0.0, 0.0)]
 
     def _build_attitude_target(self, loop) -> list:

@@ -57,6 +57,7 @@ HEARTBEAT_PERIOD_S = 1.0
 STOP_GRACE_S = 0.25         # after motors to zero on a signal: answer one more sample, or wait this long
 ALARM_PERIOD_S = 1.0        # a repeating numerical alarm is sent at most this often
 ALIVE_CHECK_S = 0.1
+LIFTOFF_CLIMB_M = 0.1      # a takeoff adapts nothing until the vehicle has climbed this far from its rest
 AUTO_ARM_RETRY_S = 0.5      # a ground start whose arming is refused tries again this often ...
 AUTO_ARM_WAIT_S = 60.0      # ... for this long (flight time), then gives up
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
@@ -141,6 +142,7 @@ class FlightLoop:
         self._in_step = False
         self._flown = False
         self._takeoff_end = math.inf
+        self._liftoff_z = -math.inf       # TAKEOFF: adaptation frozen until the vehicle climbed LIFTOFF_CLIMB_M
         self._mission_trajectory = None
         self._hold_start = 0.0
         self._last_alarm_s = -math.inf
@@ -222,6 +224,7 @@ class FlightLoop:
             elif new is Mode.TAKEOFF:
                 self._mission_trajectory, climb_s = takeoff_trajectory(self.mission, here, t)
                 self._takeoff_end = t + climb_s
+                self._liftoff_z = here[2] + LIFTOFF_CLIMB_M  # adaptation waits until it is off the ground
             elif old is Mode.DISARMED:  # an airborne start
                 self._mission_trajectory = self.mission
             self.trajectory = self._mission_trajectory
@@ -324,8 +327,10 @@ class FlightLoop:
         timed = self._timed
         if timed:
             compute_start = time.perf_counter_ns()
-        out, commands, flags = guarded_step(self.controller, measurement, reference, dt,
-                                            land.state.maybe_landed or not modes.flying, self.params)
+        if measurement.position[2] >= self._liftoff_z:
+            self._liftoff_z = -math.inf  # off the ground: from here on the land detector decides
+        freeze = land.state.maybe_landed or not modes.flying or (flown_mode is Mode.TAKEOFF and self._liftoff_z > -math.inf)
+        out, commands, flags = guarded_step(self.controller, measurement, reference, dt, freeze, self.params)
         if self._delay_s:
             end = time.perf_counter() + self._delay_s
             while time.perf_counter() < end:
@@ -360,7 +365,7 @@ class FlightLoop:
         transport = self.transport
         if timed:
             compute_ns = time.perf_counter_ns() - compute_start
-        transport.send_step(time_usec, reference, commands, modes.armed, flown_mode is Mode.LAND)
+        transport.send_step(time_usec, reference, commands, modes.armed, flown_mode in SCORED)
         if timed:
             sent_ns = transport.now_ns()
             realtime = transport.realtime
@@ -425,11 +430,30 @@ class FlightLoop:
             self._auto_arm_pending, self._auto_arm_next_t = True, AUTO_ARM_RETRY_S
             self._auto_arm_why = arming_refusal(facts)
             self._event(f"waiting to arm: {self._auto_arm_why}", mavlink.MAV_SEVERITY_NOTICE)
+        reader = getattr(self.transport, "input", None)
+        if reader is not None:
+            self._event(f"state from {self.state_source.name}; the simulator sends {reader.report()}", to_gcs=False)
         if not self.options.quiet:
             where = ("in the air" if airborne else "on the ground: taking off" if self.modes.armed
                      else "on the ground, disarmed")
             print(f"flightctl: vehicle found ({sample.source} state), {'armed ' if self.armed else ''}{where}",
                   file=sys.stderr, flush=True)
+
+    def _what_arrived(self) -> str:
+        """For a vehicle that never gave a state: what it sent, what the source needs, and the
+        estimator's own word."""
+        reader = getattr(self.transport, "input", None)
+        if reader is None:
+            return ""
+        source = self.state_source.name
+        text = f": the simulator sent {reader.report()}"
+        missing = reader.missing_for(source)
+        if missing:
+            text += f"; EST_SOURCE {source} needs {missing}"
+        estimate = self.state_source.estimate
+        if estimate is not None and not estimate.flags.aligned:
+            text += f"; estimator: {estimate.flags.reason} (it aligns at rest)"
+        return text
 
     def _retry_auto_arm(self, t: float, sample) -> None:
         self._auto_arm_next_t = t + AUTO_ARM_RETRY_S
@@ -561,7 +585,7 @@ class FlightLoop:
                 self._finish("vehicle_lost", gone)
             elif now - self._start_clock > VEHICLE_WAIT_S:
                 self._finish("vehicle_lost", f"no vehicle state on {self.transport.describe()} after "
-                                             f"{VEHICLE_WAIT_S:.0f} s")
+                                             f"{VEHICLE_WAIT_S:.0f} s{self._what_arrived()}")
             return
         age = now - self._last_state_clock
         if age > p["FS_STATE_T"] and not self._state_lost:
@@ -743,6 +767,7 @@ class FlightLoop:
                      "compute_us": self.stats.compute_us.summary(),
                      "missed_deadlines": self.stats.missed_deadlines if self.transport.realtime else None,
                      "skipped_samples": self.stats.skipped_samples},
+            "simulator_sends": counters.get("arrivals"),
             "stale_samples": counters.get("stale_samples", 0),
             "resent_answers": counters.get("resent_answers", 0),
             "rejected_samples": rejected,

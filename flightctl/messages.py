@@ -23,9 +23,10 @@ HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP = 1
 # POSITION_TARGET_LOCAL_NED.type_mask: position, velocity and acceleration given (bit 9 clear:
 # acceleration, not force); yaw and yaw rate ignored (bits 10, 11)
 TARGET_TYPE_MASK_PVA = (1 << 10) | (1 << 11)
-# landing: the vertical position is a push into the ground, not a place (PX4 sends it NaN), so
-# POSITION_TARGET says z ignored (bit 2) and a simulator does not score it
-TARGET_TYPE_MASK_LANDING = TARGET_TYPE_MASK_PVA | (1 << 2)
+# a step outside the planned flight (on the ground, landing, holding, failsafe): z ignored (bit 2),
+# so a simulator scores the steps flightctl scores (a landing's height is a push into the ground,
+# not a place: PX4 sends it NaN)
+TARGET_TYPE_MASK_UNSCORED = TARGET_TYPE_MASK_PVA | (1 << 2)
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
 # base_mode of PX4's auto modes: custom mode, auto, guided, stabilized (pymavlink's px4_map)

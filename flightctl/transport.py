@@ -36,9 +36,10 @@ class Transport(Protocol):
         """State samples (flightctl.messages.StateSample) newer than ``last_time_usec`` with their
         receipt stamps (ns), oldest first; waits at most ``timeout`` s (busy-polling ``spin`` s)."""
 
-    def send_step(self, time_usec: int, reference, commands, armed: bool, landing: bool = False) -> None:
-        """The answer to the sample of ``time_usec``: the reference (``landing``: its height is a
-        push into the ground, not a place) and the rotor commands."""
+    def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
+        """The answer to the sample of ``time_usec``: the reference (``scored``: a step of the
+        planned flight, which a simulator may score; not, on the ground, landing, holding) and the
+        rotor commands."""
 
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
         """Rotor commands outside a step (failsafe thrust, motors to zero now)."""

@@ -114,11 +114,11 @@ class MavlinkVehicle:
             self.stale_samples += 1
 
     # --- out ------------------------------------------------------------------------------------
-    def send_step(self, time_usec: int, reference, commands, armed: bool, landing: bool = False) -> None:
-        """The reference first, so a lockstep simulator scores the step against it (not while
-        landing: its z is then a push into the ground), then the command."""
+    def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
+        """The reference first, so a lockstep simulator scores the step against it (only a step of
+        the planned flight, ``scored``: the others say z ignored), then the command."""
         position, velocity, acceleration = messages.target_fields(reference)
-        mask = messages.TARGET_TYPE_MASK_LANDING if landing else messages.TARGET_TYPE_MASK_PVA
+        mask = messages.TARGET_TYPE_MASK_PVA if scored else messages.TARGET_TYPE_MASK_UNSCORED
         target = self.link.mav.position_target_local_ned_encode(
             time_usec // 1000, messages.MAV_FRAME_LOCAL_NED, mask,
             *position, *velocity, *acceleration, 0.0, 0.0)

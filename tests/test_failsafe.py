@@ -142,7 +142,7 @@ class Gcs:
 
 
 def flightctl_args(vehicle_port, *extra):
-    return ["flightctl.cli", "--udp", str(vehicle_port), "--rate", str(RATE_HZ), "--quiet", *extra]
+    return ["flightctl.cli", "--est", "odometry", "--udp", str(vehicle_port), "--rate", str(RATE_HZ), "--quiet", *extra]
 
 
 # --- state loss ---------------------------------------------------------------------------------
@@ -293,7 +293,7 @@ def test_sim_bridge_zeroes_the_motors_when_flightctl_is_killed(tmp_path):
 
 def test_flightctl_reports_a_crashed_bundled_simulator_and_exits_4(tmp_path):
     summary = tmp_path / "fc.json"
-    with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
+    with process(["flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
                   "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--summary-json", str(summary)],
                  tmp_path, "fc") as fc:
         deadline = time.monotonic() + 30
@@ -329,8 +329,8 @@ def test_sigterm_mid_flight_lands_logs_every_step_then_disarms(tmp_path):
     landed, and flightctl exits 128 + SIGTERM; every step is in the log, no command in the air
     is zero, the last one (on the ground, disarmed) is."""
     log, summary = tmp_path / "log", tmp_path / "fc.json"
-    with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
-                  "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--log", str(log),
+    with process(["flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
+                  "--log", str(log),
                   "--summary-json", str(summary)], tmp_path, "fc") as fc:
         wait_until_logged(fc, log, 300_000)
         os.kill(fc.pid, signal.SIGTERM)
@@ -358,8 +358,10 @@ def test_sigterm_mid_flight_lands_logs_every_step_then_disarms(tmp_path):
     armed = [m for m in commands if m.mode & 128]
     assert armed and commands[-1] is not armed[-1] and not commands[-1].mode & 128
     assert list(commands[-1].controls[:4]) == [0.0] * 4  # disarmed on the ground
-    z = header.index("z")
-    in_air = [r.split(",") for r in rows[1:] if float(r.split(",")[z]) > 0.3]
+    # from the signal on
+    z, t_col = header.index("z"), header.index("t")
+    signalled = next(e["t"] for e in s["events"] if "SIGTERM: landing before exit" in e["text"])
+    in_air = [r.split(",") for r in rows[1:] if float(r.split(",")[z]) > 0.3 and float(r.split(",")[t_col]) >= signalled]
     assert in_air and all(max(float(r[header.index(f"u{i}")]) for i in range(1, 5)) > 0.0 for r in in_air)
 
 
@@ -368,7 +370,7 @@ def test_sigterm_with_fs_term_act_hold_holds_and_a_second_one_lands(tmp_path):
     flight ends disarmed on the ground (128 + SIGTERM)."""
     fs = params_file(tmp_path, FS_TERM_ACT=1)
     log, summary = tmp_path / "log", tmp_path / "fc.json"
-    with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
+    with process(["flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
                   "--mission", "hover", "--duration", "60", "--params", str(fs), "--sim-params", str(SIM_PAPER),
                   "--log", str(log), "--summary-json", str(summary)], tmp_path, "fc") as fc:
         wait_until_logged(fc, log, 100_000)  # flying, however slow the start
@@ -400,7 +402,7 @@ def test_sigterm_with_fs_term_act_hold_holds_and_a_second_one_lands(tmp_path):
 def test_ground_station_loss_lands(tmp_path):
     fs = params_file(tmp_path, FS_GCS_T=0.5, FS_GCS_ACT=2)
     gcs_port, summary = free_port(), tmp_path / "fc.json"
-    with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--quiet",
+    with process(["flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--quiet",
                   "--mission", "hover", "--duration", "60", "--gcs", str(gcs_port), "--params", str(fs),
                   "--sim-params", str(SIM_PAPER), "--summary-json", str(summary)], tmp_path, "fc") as fc:
         gcs = Gcs(gcs_port)

@@ -319,7 +319,7 @@ def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in
     flight is refused, a forced one (param2 21196) is not."""
     from test_failsafe import PAPER, SIM_PAPER, Gcs, free_port, process
     gcs_port = free_port()
-    with process(["flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--no-auto-arm", "--quiet",
+    with process(["flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--no-auto-arm", "--quiet",
                   "--mission", "hover", "--duration", "300", "--gcs", str(gcs_port), "--params", str(PAPER),
                   "--sim-params", str(SIM_PAPER), "--", "--start", "ground"], tmp_path, "fc") as fc:
         gcs = Gcs(gcs_port)

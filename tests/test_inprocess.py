@@ -75,7 +75,7 @@ def test_in_process_and_mavlink_lockstep_flights_are_the_same_flight(tmp_path, k
     inproc = run_flight(ctrl, sim, PaperTrajectory(), control_rate_hz=RATE_HZ)
     files = (["--params", "params/paper.params", "--sim-params", "params/sim_paper.params"] if kind == "paper" else [])
     fc_json, sim_json = tmp_path / "fc.json", tmp_path / "sim.json"
-    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep",
                            "--quiet", "--gcs", "0", *files, "--summary-json", str(fc_json), "--",
                            "--summary-json", str(sim_json)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -127,7 +127,7 @@ def test_a_ground_start_freezes_adaptation_until_takeoff_in_process():
 @pytest.mark.e2e
 def test_a_ground_start_freezes_adaptation_until_takeoff_over_mavlink(tmp_path):
     log = tmp_path / "log"
-    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep",
                            "--quiet", "--gcs", "0", "--duration", "12", "--log", str(log), "--", "--start", "ground"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode in (0, 5), proc.stderr

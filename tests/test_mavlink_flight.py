@@ -32,7 +32,7 @@ SIM_PAPER = ROOT / "params" / "sim_paper.params"
 
 
 def run_flightctl(args, timeout=120.0):
-    proc = subprocess.Popen([sys.executable, "-m", "flightctl.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "flightctl.cli", "--est", "odometry", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=timeout)

@@ -112,7 +112,7 @@ def test_the_command_line_lands_a_duration_flight_and_a_then_land_csv(tmp_path):
     csv.write_text(TAKEOFF_AND_HOLD_CSV)
     for args in (["--duration", "5"], ["--mission", str(csv), "--then", "land"]):
         out = tmp_path / "fc.json"
-        proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim",
+        proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim",
                                "--lockstep", "--quiet", "--gcs", "0", *args, "--summary-json", str(out)],
                               cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr

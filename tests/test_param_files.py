@@ -115,7 +115,7 @@ def test_ground_station_tunes_a_flying_controller(tmp_path):
     from flightctl.link import MavLink
     gcs_port = free_port()
     log = tmp_path / "log"
-    proc = subprocess.Popen([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim",
+    proc = subprocess.Popen([sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim",
                              "--mission", "hover", "--duration", "12", "--gcs", str(gcs_port), "--quiet",
                              "--log", str(log)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)

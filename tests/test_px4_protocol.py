@@ -99,9 +99,9 @@ def test_a_command_older_than_the_current_sample_is_stale_in_lockstep(tmp_path):
         collect(link, 0.2, msgs)
         sensor_times = [m.time_usec for m in msgs if m.get_type() == "HIL_SENSOR"]
         assert len(set(sensor_times)) == len(sensor_times)
+        sim.proc.send_signal(2)  # before the link closes: a close first would race it (exit 1 or -2)
+        assert sim.wait() == 0
         with contextlib.suppress(LinkClosedError):
             link.close()
-        sim.proc.send_signal(2)
-        assert sim.wait() == 0
         s = sim.summary()
     assert s["commands"]["stale"] == 1 and s["commands"]["future"] == 1 and s["commanded_steps"] >= 1

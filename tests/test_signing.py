@@ -191,7 +191,7 @@ def test_signed_flight_end_to_end_and_a_readable_key_refused(tmp_path):
     key = tmp_path / "fc.key"
     key.write_bytes(KEY)
     key.chmod(0o644)
-    base = [sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep", "--quiet",
+    base = [sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--quiet",
             "--params", str(ROOT / "params" / "paper.params"), "--sim-params", str(ROOT / "params" / "sim_paper.params")]
     refused = subprocess.run(base + ["--signing-key", str(key), "--gcs", "0"], cwd=ROOT, capture_output=True,
                              text=True, timeout=60)

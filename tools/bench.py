@@ -139,7 +139,7 @@ def free_udp_port() -> int:
 
 def fly(extra, tmp: Path, timeout: float = 300.0, ctrl_file=PAPER, sim_file=SIM_PAPER):
     fc_json, sim_json = tmp / "fc.json", tmp / "sim.json"
-    cmd = [sys.executable, "-m", "flightctl.cli", "--udp", str(free_udp_port()), "--with-sim", "--gcs", "0",
+    cmd = [sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_udp_port()), "--with-sim", "--gcs", "0",
            "--quiet", "--params", str(ctrl_file), "--sim-params", str(sim_file), "--summary-json", str(fc_json),
            *extra, "--", "--summary-json", str(sim_json)]
     start = time.perf_counter()

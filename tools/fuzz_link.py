@@ -161,7 +161,7 @@ class Packets:
 
 
 def flightctl_cmd(args, sim_port, gcs_port, tmp: Path, tag: str, params_file: str) -> list[str]:
-    cmd = [sys.executable, "-m", "flightctl.cli", "--udp", str(sim_port), "--with-sim", "--lockstep", "--quiet",
+    cmd = [sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(sim_port), "--with-sim", "--lockstep", "--quiet",
            "--gcs", str(gcs_port), "--params", params_file, "--summary-json", str(tmp / f"{tag}_fc.json")]
     if args.sim_params:
         cmd += ["--sim-params", args.sim_params]

@@ -100,7 +100,7 @@ def fly_flightctl(scn: str, wind: str, seed: int, work: Path) -> dict:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a free loopback port
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    cmd = [sys.executable, "-m", "flightctl.cli", "--udp", str(port), "--with-sim", "--lockstep", "--quiet",
+    cmd = [sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(port), "--with-sim", "--lockstep", "--quiet",
            "--gcs", "0", "--params", "params/iris.params", "--mission", mission_arg, "--summary-json", str(fc_json)]
     if scn == "paper":
         cmd += ["--duration", f"{8.0 + PAPER_S + 0.5:g}"]

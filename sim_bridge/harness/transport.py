@@ -151,7 +151,7 @@ class InProcessVehicle:
         return ((sample, time.monotonic_ns()),)
 
     # --- commands -------------------------------------------------------------------------------
-    def send_step(self, time_usec: int, reference, commands, armed: bool, landing: bool = False) -> None:
+    def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
         self.send_command(time_usec, commands, armed)
 
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
