@@ -17,7 +17,8 @@ CSV_COLUMNS = (
     + [f"{name}_{c}" for name in ("xi", "xi_des") + INNER_SIGNALS for c in ("z", "phi", "theta", "psi")]
     + ["w_norm"]
     + [f"{name}_{a}" for name in TRN_SIGNALS for a in ("x", "y")]
-    + ["trn_w_norm", "t1", "t2", "t3", "t4", "u1", "u2", "u3", "u4", "saturated", "latency_us", "mode"])
+    + ["trn_w_norm", "t1", "t2", "t3", "t4", "u1", "u2", "u3", "u4", "saturated", "latency_us", "mode"]
+    + ["est_err_h", "est_err_v", "est_err_tilt_deg", "est_err_heading_deg"])  # against the truth, when sent
 NAN4, NAN2 = ("nan",) * 4, ("nan",) * 2
 
 
@@ -32,6 +33,7 @@ class FlightLog:
         self._csv_file = open(self.directory / "controller.csv", "w", newline="", buffering=1 << 16)
         self._csv = csv.writer(self._csv_file)
         self._csv.writerow(CSV_COLUMNS)
+        self.truth_score = None  # the flight loop's (flightctl.state_source.TruthScore): estimation errors
 
     def write_step(self, t, sample, out, controller, commands, latency_us, mode) -> None:
         """One row: the state, the references and the controller's status() (NaN for a part the
@@ -52,7 +54,12 @@ class FlightLog:
         self._csv.writerow([
             f"{t:.6f}", sample.time_usec, *p, *out.reference.position, *out.xi,
             *out.attitude_reference.xi, *inner, *outer,
-            *out.thrusts, *commands, int(out.saturated), f"{latency_us:.1f}", str(mode)])
+            *out.thrusts, *commands, int(out.saturated), f"{latency_us:.1f}", str(mode), *self._estimation_errors()])
+
+    def _estimation_errors(self):
+        """The newest estimate-against-truth errors (m, m, deg, deg), NaN without a truth."""
+        errors = self.truth_score.last_errors if self.truth_score is not None else None
+        return NAN4 if errors is None else tuple(f"{e:.5f}" for e in errors)
 
     def note(self, text: str) -> None:
         with open(self.directory / "events.txt", "a") as f:

@@ -387,7 +387,8 @@ class GroundStation(GcsPort):
     def _build_controller(self, loop) -> list:
         """The controller's status(): D_hat (DHAT_*), Delta_hat (NN_*), observer error e_D (ED_*)
         per channel and |W| (W_NORM) of the inner NN + DO; D_hat (TDHAT_X/Y) and |W| (TW_NORM) of
-        the translational one while it flies."""
+        the translational one while it flies; and when the simulator sends its truth, the
+        estimate's error against it (EST_ERR_H / _V m, EST_ERR_TLT / _HDG deg)."""
         if loop.controller is None:
             return []
         status = loop.controller.status()
@@ -403,6 +404,10 @@ class GroundStation(GcsPort):
         if trn is not None and trn.disturbance_estimate:
             out += [self._named(loop, f"TDHAT_{a}", v) for a, v in zip("XY", trn.disturbance_estimate)]
             out.append(self._named(loop, "TW_NORM", trn.weight_norm))
+        score = getattr(loop, "truth_score", None)
+        if score is not None and score.last_errors is not None:  # the estimate against the simulator's truth
+            out += [self._named(loop, name, v) for name, v in zip(("EST_ERR_H", "EST_ERR_V", "EST_ERR_TLT",
+                                                                  "EST_ERR_HDG"), score.last_errors)]
         return out
 
     def _build_latency(self, loop) -> list:

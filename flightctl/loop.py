@@ -112,6 +112,9 @@ class FlightLoop:
         if hasattr(transport, "set_step_kind"):  # what steps the flight: the source's input
             transport.set_step_kind(STEP_KIND[self.state_source.name])
         self.truth_score = TruthScore()
+        for observer in self.observers:  # the log reports the estimation error beside each step
+            if hasattr(observer, "truth_score"):
+                observer.truth_score = self.truth_score
         self.unanswered_without_state = 0           # sensor samples answered before a state existed
         self._landed_since: float | None = 0.0      # loop time since which the detector says landed
         self._ground_since = 0.0                    # loop time GROUND was entered
