@@ -388,7 +388,7 @@ class GroundStation(GcsPort):
         """The controller's status(): D_hat (DHAT_*), Delta_hat (NN_*), observer error e_D (ED_*)
         per channel and |W| (W_NORM) of the inner NN + DO; D_hat (TDHAT_X/Y) and |W| (TW_NORM) of
         the translational one while it flies; and when the simulator sends its truth, the
-        estimate's error against it (EST_ERR_H / _V m, EST_ERR_TLT / _HDG deg)."""
+        estimate's error against it (EST_ERR_H / _V m, EST_ERR_T tilt / _Y heading deg)."""
         if loop.controller is None:
             return []
         status = loop.controller.status()
@@ -406,8 +406,8 @@ class GroundStation(GcsPort):
             out.append(self._named(loop, "TW_NORM", trn.weight_norm))
         score = getattr(loop, "truth_score", None)
         if score is not None and score.last_errors is not None:  # the estimate against the simulator's truth
-            out += [self._named(loop, name, v) for name, v in zip(("EST_ERR_H", "EST_ERR_V", "EST_ERR_TLT",
-                                                                  "EST_ERR_HDG"), score.last_errors)]
+            out += [self._named(loop, name, v) for name, v in zip(("EST_ERR_H", "EST_ERR_V", "EST_ERR_T",
+                                                                  "EST_ERR_Y"), score.last_errors)]
         return out
 
     def _build_latency(self, loop) -> list:

@@ -228,7 +228,7 @@ def test_telemetry_is_the_ned_view_of_the_paper_frame_state(h):
     assert named["DHAT_Z"] == -1.0 and named["DHAT_PSI"] == -4.0 and named["NN_THE"] == 3.0
     assert named["ED_PHI"] == pytest.approx(0.02) and named["W_NORM"] == 1.5
     assert named["LAT_P99"] == pytest.approx(300.0, rel=0.05) and named["MISSED"] == 0
-    assert (named["EST_ERR_H"], named["EST_ERR_V"], named["EST_ERR_TLT"], named["EST_ERR_HDG"]) == pytest.approx(
+    assert (named["EST_ERR_H"], named["EST_ERR_V"], named["EST_ERR_T"], named["EST_ERR_Y"]) == pytest.approx(
         (0.01, 0.02, 0.3, 1.5))
     assert all(len(name) <= 10 for name in named)
 
