@@ -45,6 +45,7 @@ from sim_bridge.param_decls import default_sim_params  # noqa: E402
 from sim_bridge.harness.runner import run_flight  # noqa: E402
 from sim_bridge.simulation import Simulation, trim_on_reference  # noqa: E402
 from flightctl import cli_args  # noqa: E402
+from sim_bridge.harness.ports import free_port  # noqa: E402
 
 PAPER = ROOT / "params" / "paper.params"
 SIM_PAPER = ROOT / "params" / "sim_paper.params"
@@ -131,17 +132,11 @@ def bench_inprocess(ctrl, sim_params) -> float:
     return result.duration_s / (time.perf_counter() - start)
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def fly(extra, tmp: Path, timeout: float = 300.0, ctrl_file=PAPER, sim_file=SIM_PAPER):
+def fly(extra, tmp: Path, timeout: float = 300.0, ctrl_file=PAPER, sim_file=SIM_PAPER, est: str = "odometry"):
     fc_json, sim_json = tmp / "fc.json", tmp / "sim.json"
-    cmd = [sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_udp_port()), "--with-sim", "--gcs", "0",
-           "--quiet", "--params", str(ctrl_file), "--sim-params", str(sim_file), "--summary-json", str(fc_json),
-           *extra, "--", "--summary-json", str(sim_json)]
+    files = (["--params", str(ctrl_file)] if ctrl_file else []) + (["--sim-params", str(sim_file)] if sim_file else [])
+    cmd = [sys.executable, "-m", "flightctl.cli", "--est", est, "--udp", str(free_port()), "--with-sim", "--gcs", "0",
+           "--quiet", *files, "--summary-json", str(fc_json), *extra, "--", "--summary-json", str(sim_json)]
     start = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - start
@@ -169,7 +164,7 @@ def bench_echo_floor(count: int = 3000, spin: bool = False) -> dict:
     a peer that only parses and answers (no physics, no controller).  ``spin``: both ends
     busy-poll, as flightctl and sim_bridge do with LOOP_SPIN_US and SIM_SPIN_US."""
     from pymavlink.dialects.v20 import common as mavlink
-    port = free_udp_port()
+    port = free_port()
     peer = subprocess.Popen([sys.executable, str(ROOT / "tools" / "echo_peer.py"), "--port", str(port),
                              "--count", str(count), *(["--spin"] if spin else [])])
     try:
@@ -229,6 +224,10 @@ def main(argv=None) -> int:
         fc, sim, wall = fly(["--lockstep"], Path(tmp))
         results["lockstep_realtime_factor"] = fc["duration_s"] / wall
         results["lockstep_wall_s"] = wall
+        log("lockstep flight on our estimator (raw sensors, ground start, declared defaults)")
+        fc, sim, wall = fly(["--lockstep"], Path(tmp), ctrl_file=None, sim_file=None, est="ekf")
+        results["lockstep_ekf_realtime_factor"] = fc["duration_s"] / wall
+        results["lockstep_ekf_estimation_error"] = fc["estimation_error"]
         log(f"real-time flight at 1 kHz ({args.realtime_seconds:g} s)")
         fc, sim, wall = fly(["--duration", f"{args.realtime_seconds:g}"], Path(tmp))
         results["latency_us"] = fc["loop"]["latency_us"]
@@ -252,11 +251,42 @@ def main(argv=None) -> int:
     results["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                           "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
                           "pymavlink": getattr(pymavlink, "__version__", "?")}
+    results["targets"] = target_verdicts(results)
     print_table(results)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         cli_args.write_text_atomically(args.json, json.dumps(results, indent=2))
     return 0
+
+
+# The hard speed targets (README "Loop timing"): figure -> (statistic or None, "<=" / ">=", bound)
+TARGETS = {
+    "controller_step_us": [("p50", "<=", 20.0), ("p99", "<=", 60.0)],
+    "plant_step_us": [("p50", "<=", 15.0)],
+    "estimator_step_us": [("p50", "<=", 40.0)],
+    "inprocess_realtime_factor": [(None, ">=", 20.0)],
+    "lockstep_realtime_factor": [(None, ">=", 5.0)],
+    "lockstep_ekf_realtime_factor": [(None, ">=", 5.0)],
+    "latency_us": [("p99", "<=", 300.0)],
+    "missed_deadline_fraction": [(None, "<=", 0.01)],
+    "roundtrip_over_floor": [(None, "<=", 3.0)],
+}
+
+
+def target_verdicts(r: dict) -> dict:
+    """figure -> 'met' / 'not met (...)' for each figure with a target."""
+    out = {}
+    for key, checks in TARGETS.items():
+        v = r.get(key)
+        if v is None:
+            continue
+        verdicts = []
+        for stat, op, bound in checks:
+            x = v[stat] if stat else v
+            ok = x <= bound if op == "<=" else x >= bound
+            verdicts.append(f"{stat + ' ' if stat else ''}{op} {bound:g}: {'met' if ok else 'NOT met'}")
+        out[key] = "; ".join(verdicts)
+    return out
 
 
 def print_table(r: dict) -> None:
@@ -266,16 +296,17 @@ def print_table(r: dict) -> None:
         if isinstance(v, float):
             return f"{v:.4g}"
         return str(v)
-    print(f"\n{'figure':<28} value")
+    verdicts = target_verdicts(r)
+    print(f"\n{'figure':<30} {'value':<44} target")
     for key in ("controller_step_us", "controller_step_trn_us", "plant_step_us", "estimator_step_us",
-                "inprocess_realtime_factor", "lockstep_realtime_factor",
+                "inprocess_realtime_factor", "lockstep_realtime_factor", "lockstep_ekf_realtime_factor",
                 "lockstep_wall_s", "latency_us", "realtime_compute_us", "roundtrip_us", "missed_deadline_fraction",
                 "echo_floor_us", "roundtrip_over_floor", "realtime_rmse_position", "nospin_latency_us",
                 "nospin_roundtrip_us", "nospin_missed_deadline_fraction", "nospin_echo_floor_us",
                 "nospin_roundtrip_over_floor"):
-        print(f"{key:<28} {fmt(r.get(key))}")
+        print(f"{key:<30} {fmt(r.get(key)):<44} {verdicts.get(key, '')}")
     m = r["machine"]
-    print(f"{'machine':<28} {m['processor']}, {m['cpus']} cpus, Python {m['python']}, numpy {m['numpy']}, "
+    print(f"{'machine':<30} {m['processor']}, {m['cpus']} cpus, Python {m['python']}, numpy {m['numpy']}, "
           f"pymavlink {m['pymavlink']}")
 
 
