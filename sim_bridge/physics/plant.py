@@ -13,11 +13,11 @@ from flightctl.geometry import rotor_command
 from flightctl.rotations import Vec3, euler_rates_to_body_rates, euler_to_quat, mat_t_vec, \
     quat_conjugate, quat_multiply, quat_normalize, quat_to_euler, quat_to_matrix
 
-SETTLE_RATE_RADPS = 2.0  # a vehicle resting tilted on flat ground tips onto its legs this fast
-
 from .aero import aerodynamic_disturbance
 from .rigid_body import ZERO6, rk4_step, state_derivative
 from .vehicle import VehicleParams
+
+SETTLE_RATE_RADPS = 2.0  # a vehicle resting tilted on flat ground tips onto its legs this fast
 
 
 @dataclass(slots=True)
