@@ -32,6 +32,7 @@ from collections import deque
 from pathlib import Path
 
 from flightctl import cli_args
+from flightctl.state_source import SOURCES
 from flightctl.cli_args import UsageError
 from flightctl.geometry import FRAMES, MOT_FRAMES
 from flightctl.param_decls import default_params
@@ -62,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=cli_args.positive, metavar="S", help="fly only the first S seconds of the mission, then land")
     ap.add_argument("--frame", choices=MOT_FRAMES, help="rotor geometry and wire order (default: MOT_FRAME; rotors:"
                     " the CA_ROTORn_ parameters)")
+    ap.add_argument("--est", choices=SOURCES, help="state source (EST_SOURCE; default ekf): ekf, our estimator on"
+                    " HIL_SENSOR + HIL_GPS; odometry, an external estimator's ODOMETRY; truth, the simulator's"
+                    " HIL_STATE_QUATERNION (diagnosis only)")
     ap.add_argument("--gcs", type=cli_args.port_or_zero, default=14551, metavar="PORT", help="ground-station UDP port (default 14551, 0 = off)")
     ap.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address the ground-station port binds (default 127.0.0.1)")
     ap.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing on the ground-station port (and, with --with-sim,"
@@ -79,7 +83,7 @@ class BundledSim:
     """The bundled sim_bridge, started where the mission starts; its stderr is relayed line by
     line (the last lines are kept: a failed start is reported with sim_bridge's own message)."""
 
-    def __init__(self, args, rate: float):
+    def __init__(self, args, rate: float, source: str):
         cmd = [sys.executable, "-m", "sim_bridge.cli"]
         cmd += ["--udp", str(args.udp)] if args.udp is not None else ["--tcp", str(args.tcp[1])]
         cmd += ["--rate", f"{rate:g}", "--duration", "0"]  # flightctl ends the simulation
@@ -96,7 +100,13 @@ class BundledSim:
             cmd.append("--quiet")
         if args.signing_key:
             cmd += ["--signing-key", args.signing_key]
-        cmd += [a for a in args.sim_args if a != "--"]
+        extra = [a for a in args.sim_args if a != "--"]
+        if source == "ekf":  # the estimator eats raw sensors and aligns at rest: a ground start
+            if not any(a == "--sensors" or a.startswith("--sensors=") for a in extra):
+                cmd += ["--sensors", "raw"]
+            if not any(a == "--start" or a.startswith("--start=") for a in extra):
+                cmd += ["--start", "ground"]
+        cmd += extra
         self.proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True, bufsize=1)
         self.last_lines: deque[str] = deque(maxlen=5)
         self._relay = threading.Thread(target=self._relay_stderr, daemon=True)
@@ -138,7 +148,8 @@ def _stop(proc: subprocess.Popen, grace: float) -> int | None:
     return proc.wait()
 
 
-EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "vehicle_lost": 3, "link_closed": 3,
+EXIT_STATUS = {"completed": 0, "landed": 0, "disarmed": 0, "failsafe": 5, "arming_refused": 5, "vehicle_lost": 3,
+               "link_closed": 3,
                "out_of_limits": 6}
 
 
@@ -155,12 +166,14 @@ def _figure(value, fmt: str, unit: str = "") -> str:
 def print_summary(summary: dict) -> None:
     loop = summary["loop"]
     lat = loop["latency_us"]
-    rows = [("position RMSE [m]", _figure(summary["rmse_position"], ".5f")),
+    truth_scored = summary["state_source"] == "ekf" and summary.get("truth") and summary["truth"]["scored_steps"]
+    rows = [("position RMSE [m]", _figure(summary["rmse_position"], ".5f") + (" (true position)" if truth_scored else "")),
             ("xi RMSE", _figure(summary["rmse_xi"], ".3e")),
             ("largest error [m]", _figure(summary["max_position_error"], ".4f")),
             ("flight time [s]", f"{summary['duration_s']:.3f}"),
             ("control steps", f"{summary['steps']} ({summary['scored_steps']} of the mission, scored)"),
             ("state source", str(summary["state_source"])),
+            *(_estimation_rows(summary)),
             ("saturated steps", _figure(None if summary["saturation_fraction"] is None
                                         else 100 * summary["saturation_fraction"], ".3f", " %")),
             ("loop rate [Hz]", "-" if loop["rate_hz"] is None else f"{loop['rate_hz']:.1f}"),
@@ -179,6 +192,19 @@ def print_summary(summary: dict) -> None:
     print("\nflightctl summary")
     for name, value in rows:
         print(f"  {name:<26} {value}")
+
+
+def _estimation_rows(summary: dict) -> list:
+    """The estimate against the truth (when the simulator sent it) and what flew on it."""
+    rows = []
+    e = summary.get("estimation_error")
+    if e:
+        rows.append(("estimation error p95", f"{e['horizontal_p95_m']:.3f} m horizontal, {e['vertical_p95_m']:.3f} m "
+                     f"vertical, {e['tilt_p95_deg']:.2f} deg tilt, {e['heading_p95_deg']:.2f} deg heading"))
+        if summary["state_source"] == "ekf":
+            rows.append(("position RMSE flown [m]", _figure(summary["rmse_position_flown"], ".5f")
+                         + " (against the estimate)"))
+    return rows
 
 
 def _signing_key(args):
@@ -211,6 +237,8 @@ def prepare_flight(args):
         params.load(args.params, compid=1)
     if args.frame:
         params.set("MOT_FRAME", MOT_FRAMES.index(args.frame))
+    if args.est:
+        params.set("EST_SOURCE", SOURCES.index(args.est))
     if args.mission.lower() in START_RELATIVE:
         mission = AtStart(args.mission.lower(), args.duration) if args.duration else AtStart(args.mission.lower())
     else:
@@ -256,7 +284,11 @@ def fly(args) -> int:
         except (LinkError, OSError) as exc:
             print(f"flightctl: --gcs {args.gcs} --bind {args.bind}: {exc}", file=sys.stderr)
             return 2
-    sim = BundledSim(args, rate) if args.with_sim else None
+    source = SOURCES[int(params["EST_SOURCE"])]
+    if source == "truth" and not args.quiet:
+        print("flightctl: flying on the simulator's ground truth (EST_SOURCE truth): for diagnosis only,"
+              " no real vehicle has it", file=sys.stderr)
+    sim = BundledSim(args, rate, source) if args.with_sim else None
     link = gcs = log = loop = None
     signals = []
     summary = None
@@ -266,7 +298,7 @@ def fly(args) -> int:
             deadline = time.monotonic() + 10.0
             while True:  # the simulator (TCP server) may still be starting
                 try:
-                    link = MavLink.tcp_client(host, port, timeout=2.0, expected_sysid=1,
+                    link = MavLink.tcp_client(host, port, timeout=2.0, expected_sysid=None,
                                               source_system=1, source_component=1)
                     break
                 except LinkError:
@@ -274,7 +306,7 @@ def fly(args) -> int:
                         raise
                     time.sleep(0.1)
         else:
-            link = MavLink.udp_client("127.0.0.1", args.udp, expected_sysid=1, source_system=1, source_component=1)
+            link = MavLink.udp_client("127.0.0.1", args.udp, expected_sysid=None, source_system=1, source_component=1)
         if key is not None and (args.with_sim or args.sign_vehicle_link):
             link.enable_signing(key, link_id=1)
         if gcs_link is not None:
