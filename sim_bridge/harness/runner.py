@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightctl.control.model import AttitudeAltitudeModel, nominal_vehicle_from_params
+from flightctl import frames
 from flightctl.control.px4_pid import Px4CascadedPid
 from flightctl.control.quad import QuadController, translational_divider
 from flightctl.loop import FlightLoop, LoopOptions
@@ -151,6 +152,8 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
                       LoopOptions(lockstep=True, rate_hz=rate, quiet=True, then=then),
                       observers=[score, *observers],
                       controller_factory=lambda params: make_controller(controller, params, px4_gains))
+    if state_source == "ekf":  # the flight's frame is the estimator's: its origin is its first good fix
+        score.local_origin = lambda: loop.state_source.origin
     summary = loop.run()
     return score.result(dt, sim, summary)
 
@@ -167,6 +170,21 @@ class _TruthScore:
         self.diverged = False
         self._last_thrusts = None
         self.recorder = _Recorder(controller_params) if record else None
+        self.local_origin = lambda: None   # the flight's local origin (frames.Home), when not the home
+        self._offset = None                # that origin in the plant's frame (NWU, m)
+
+    def _origin_offset(self):
+        """Where the flight's local origin lies in the plant's frame: an estimated flight's
+        references are about the estimator's origin (its first good GPS fix, PX4's initReference),
+        a GPS error away from the simulation's home; the plant is scored in that frame."""
+        if self._offset is None:
+            origin = self.local_origin()
+            if origin is None:
+                return (0.0, 0.0, 0.0)
+            home = self.transport.home
+            self._offset = frames.vec_ned_to_nwu(
+                frames.geodetic_to_ned(origin.lat_deg, origin.lon_deg, origin.alt_m, home))
+        return self._offset
 
     def write_step(self, t, sample, out, controller, commands, latency_us, mode) -> None:
         if mode not in SCORED:
@@ -175,7 +193,8 @@ class _TruthScore:
         xi_des = out.attitude_reference.xi
         state = plant.state
         ref = out.reference.position
-        ex, ey, ez = state[0] - ref[0], state[1] - ref[1], state[2] - ref[2]
+        o = self._origin_offset()
+        ex, ey, ez = state[0] - o[0] - ref[0], state[1] - o[1] - ref[1], state[2] - o[2] - ref[2]
         sq_position = ex * ex + ey * ey + ez * ez
         self.steps += 1
         self.sum_sq_position += sq_position

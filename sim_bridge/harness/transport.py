@@ -54,7 +54,7 @@ class InProcessVehicle:
     def __init__(self, sim: Simulation, divider: int, n_samples: Optional[int] = None,
                  progress: Optional[Callable[[float, Optional[float]], None]] = None, progress_every: int = 1000,
                  home: Home = PX4_SITL_HOME):
-        self.sim, self.divider, self.n_samples = sim, divider, n_samples
+        self.sim, self.divider, self.n_samples, self.home = sim, divider, n_samples, home
         self.period_us = divider * sim.dt * 1e6
         self.raw = bool(int(sim.params.get("SIM_RAW_EN", 0)))
         if self.raw:  # the endpoint's messages, on the wire and back (module docstring)
