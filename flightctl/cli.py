@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lockstep", action="store_true", help="lockstep with the simulator (deterministic, faster than real time)")
     ap.add_argument("--rate", type=cli_args.positive, metavar="HZ",
                     help=f"sensor/control rate (default {LOCKSTEP_RATE_HZ:g} in lockstep, LOOP_RATE_HZ otherwise)")
-    ap.add_argument("--params", metavar="FILE", help="flightctl parameter file (.params, QGC format)")
+    ap.add_argument("--params", metavar="FILE", action="append", help="flightctl parameter file (.params, QGC"
+                    " format); repeat to load several, in order (a vehicle, then a sensor profile)")
     ap.add_argument("--mission", default="paper", help="paper (default); hover (hold where the vehicle is found, 10 s or --duration); step (1 m north from there); or a waypoint .csv / QGC .plan file")
     ap.add_argument("--then", choices=("hold", "land"), default="hold",
                     help="when a mission ends in the air: hold at its last point (default, as PX4) or land")
@@ -232,9 +233,10 @@ def prepare_flight(args):
     if args.sim_params:  # sim_bridge checks its values when it starts (flightctl does not read them)
         cli_args.check_input_file("--sim-params", args.sim_params)
     params = default_params()
-    if args.params:
-        cli_args.check_input_file("--params", args.params)
-        params.load(args.params, compid=1)
+    for path in args.params or ():
+        cli_args.check_input_file("--params", path)
+    for path in args.params or ():
+        params.load(path, compid=1)
     if args.frame:
         params.set("MOT_FRAME", MOT_FRAMES.index(args.frame))
     if args.est:

@@ -11,7 +11,9 @@ estimate was paired with the simulator's HIL_STATE_QUATERNION), the true positio
 planned flight (takeoff and mission) and the rotor saturation.
 
 Variants: ``ekf`` (the declared defaults: PX4's EKF2 noise parameters), ``ekf_matched`` (the noise
-told what the raw sensors are: EKF2_GPS_P_NOISE 0.05 m, EKF2_BARO_NOISE 0.15 m) and ``truth``
+told what the raw sensors are: params/gazebo_sensors.params, EKF2_GPS_P_NOISE 0.05 m,
+EKF2_GPS_V_NOISE 0.05 m/s, EKF2_BARO_NOISE 0.15 m), ``ekf_lag50``
+(the defaults on rotors that lag the command by 50 ms, SIM_MOT_TAU 0.05) and ``truth``
 (the same controller on the perfect state).  Scenarios: ``paper`` (the paper's trajectory and
 landing, in its wind) and ``hover_gusts`` (a 20 s hover at 2.5 m in the 5 m/s design wind with its
 gusts, SIM_WIND strong).
@@ -25,6 +27,7 @@ import json
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 from flightctl import cli_args
 from flightctl.param_decls import default_params
@@ -33,7 +36,13 @@ from sim_bridge.harness.runner import run_flight
 from sim_bridge.param_decls import default_sim_params, sensor_preset_params
 from sim_bridge.wind import WIND_MODELS
 
-VARIANTS = {"ekf": {}, "ekf_matched": {"EKF2_GPS_P_NOISE": 0.05, "EKF2_BARO_NOISE": 0.15}, "truth": {}}
+PROJECT = Path(__file__).resolve().parent.parent
+VARIANTS = {  # name: (controller parameters, simulator parameters, state source)
+    "ekf": ({}, {}, "ekf"),
+    "ekf_matched": (PROJECT / "params" / "gazebo_sensors.params", {}, "ekf"),
+    "ekf_lag50": ({}, {"SIM_MOT_TAU": 0.05}, "ekf"),
+    "truth": ({}, {}, "odometry"),
+}
 SCENARIOS = ("paper", "hover_gusts")
 RATE_HZ = 250.0
 
@@ -41,10 +50,15 @@ RATE_HZ = 250.0
 def fly(task):
     scenario, variant, seed = task
     ctrl = default_params()
-    ctrl.update(VARIANTS[variant])
+    ctrl_over, sim_over, source = VARIANTS[variant]
+    if isinstance(ctrl_over, Path):
+        ctrl.load(str(ctrl_over), compid=1)
+    else:
+        ctrl.update(ctrl_over)
     sim = default_sim_params()
-    if variant != "truth":
+    if source == "ekf":
         sim.update(sensor_preset_params("raw"))
+    sim.update(sim_over)
     sim.update({"SIM_SEED": seed})
     if scenario == "hover_gusts":
         sim.update({"SIM_WIND": WIND_MODELS.index("strong")})
@@ -53,7 +67,7 @@ def fly(task):
         mission = PaperTrajectory()
     start = time.perf_counter()
     r = run_flight(ctrl.as_dict(), sim.as_dict(), mission, control_rate_hz=RATE_HZ, start="ground", then="land",
-                   state_source="odometry" if variant == "truth" else "ekf")
+                   state_source=source)
     s = r.loop_summary
     e = s["estimation_error"] or {}
     return task, {"estimation_error": {k: v for k, v in e.items() if k != "paired_steps"},
