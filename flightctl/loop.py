@@ -60,6 +60,7 @@ ALIVE_CHECK_S = 0.1
 LIFTOFF_CLIMB_M = 0.1      # a takeoff adapts nothing until the vehicle has climbed this far from its rest
 AUTO_ARM_RETRY_S = 0.5      # a ground start whose arming is refused tries again this often ...
 AUTO_ARM_WAIT_S = 60.0      # ... for this long (flight time), then gives up
+NOT_AT_REST_WARN_US = 2_000_000   # the estimator unaligned and the vehicle moving this long: said once
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
             Mode.HOLD: mavlink.MAV_SEVERITY_WARNING}
 ZERO4 = [0.0, 0.0, 0.0, 0.0]
@@ -116,6 +117,8 @@ class FlightLoop:
             if hasattr(observer, "truth_score"):
                 observer.truth_score = self.truth_score
         self.unanswered_without_state = 0           # sensor samples answered before a state existed
+        self._moving_since_us = None                # the estimator unaligned and the vehicle not at rest
+        self._warned_not_at_rest = False
         self._landed_since: float | None = 0.0      # loop time since which the detector says landed
         self._ground_since = 0.0                    # loop time GROUND was entered
         self._mission_ends_on_ground = self._mission_truncated = False
@@ -279,12 +282,31 @@ class FlightLoop:
         simulator still gets its answer (lockstep waits for it): motors off when disarmed, equal
         rotor commands at hover (failsafe: its thrust) when armed."""
         self.unanswered_without_state += 1
+        self._watch_alignment(time_usec)
         if not self.modes.armed:
             commands = ZERO4
         else:
             fraction = 1.0 if not self.modes.in_failsafe else float(self.params["FS_DESC_THR"])
             commands = hover_commands(self.params, fraction)
         self.transport.send_command(time_usec, commands, self.modes.armed)
+
+    def _watch_alignment(self, time_usec: int) -> None:
+        """Say once, loudly, when the estimator cannot align because the vehicle is not at rest
+        (a simulator that starts in the air, or a vehicle moved): flightctl stays disarmed."""
+        est = getattr(self.state_source, "estimator", None)
+        if est is None or self._warned_not_at_rest or est.aligned:
+            return
+        if est.flags.at_rest:
+            self._moving_since_us = None
+            return
+        if self._moving_since_us is None:
+            self._moving_since_us = time_usec
+        elif time_usec - self._moving_since_us > NOT_AT_REST_WARN_US:
+            self._warned_not_at_rest = True
+            self._event("estimator: the vehicle is not at rest (started in the air, or moving), so it cannot"
+                        " align and flightctl stays disarmed; start the simulator on the ground with raw sensors"
+                        " (sim_bridge --sensors raw --start ground) or fly on its ODOMETRY (--est odometry)",
+                        mavlink.MAV_SEVERITY_WARNING)
 
     def _newest_accepted(self, samples):
         """The newest sample the guard accepts (each is checked in order, as each is the

@@ -125,7 +125,7 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           " motor model): the NN + DO controller's rotor commands lead it so the rotors respond with"
           " MOT_TAU_RESP instead (flightctl.control.model.RotorLagLead).  The lead multiplies the"
           " high-frequency command change by MOT_TAU / MOT_TAU_RESP."),
-    _real("MOT_TAU_RESP", 0.015, 0.001, 0.5, "s", "Rotor time constant the command lead leaves (MOT_TAU > 0)",
+    _real("MOT_TAU_RESP", 0.025, 0.001, 0.5, "s", "Rotor time constant the command lead leaves (MOT_TAU > 0)",
           "At most MOT_TAU."),
     _int("MOT_DESAT", 1, 0, 1, "-",
          "Saturated rotors: 0 clip each rotor; 1 PX4's sequential desaturation (yaw given up first)",

@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from flightctl.frames import PX4_SITL_HOME, geodetic_to_ned  # noqa: E402
+from flightctl.rotations import euler_to_quat, quat_to_euler, quat_to_matrix  # noqa: E402
 from flightctl.link import LinkError, MavLink, mavlink  # noqa: E402
 from flightctl import cli_args  # noqa: E402
 
@@ -52,6 +53,7 @@ PX4_GCS_PORT, SIM_TCP_PORT = 18570, 4560
 NAN = float("nan")
 MSG_INTERVALS_US = {mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 20000,
                     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20000,
+                    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 20000,
                     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 100000,
                     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1000000}
 
@@ -84,6 +86,7 @@ class Px4Gcs:
         self.statustexts: list[tuple[float, int, str]] = []
         self.setpoints: list[tuple[float, float, float, float]] = []   # (t_s PX4 boot, x, y, z) local NED
         self.positions: list[tuple[float, float, float, float]] = []   # LOCAL_POSITION_NED (estimate)
+        self.attitudes: list[tuple[float, tuple]] = []                  # ATTITUDE_QUATERNION (estimate)
         self.acks: list = []
         self.echo = echo
         self._last_hb = 0.0
@@ -109,6 +112,8 @@ class Px4Gcs:
                 self.setpoints.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z))
             elif kind == "LOCAL_POSITION_NED":
                 self.positions.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z))
+            elif kind == "ATTITUDE_QUATERNION":
+                self.attitudes.append((msg.time_boot_ms * 1e-3, (msg.q1, msg.q2, msg.q3, msg.q4)))
             elif kind == "COMMAND_ACK":
                 self.acks.append(msg)
             elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
@@ -194,7 +199,8 @@ def read_truth(path: Path):
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
             rows.append((int(r["time_us"]) * 1e-6, float(r["x"]), float(r["y"]), float(r["z"]),
-                         float(r["roll"]), float(r["pitch"]), [float(r[f"u{i}"]) for i in range(4)], int(r["armed"])))
+                         float(r["roll"]), float(r["pitch"]), [float(r[f"u{i}"]) for i in range(4)], int(r["armed"]),
+                         float(r["yaw"])))
     return rows
 
 
@@ -239,6 +245,39 @@ def errors_against_setpoints(truth, setpoints, origin_ned, t0: float, t1: float)
         sp = (origin_ned[0] + x, origin_ned[1] + y, origin_ned[2] + z)
         out.append((t, math.dist((r[1], r[2], r[3]), sp), math.hypot(r[1] - sp[0], r[2] - sp[1]), abs(r[3] - sp[2])))
     return out
+
+
+def _truth_at(truth, times, t: float):
+    import bisect
+    i = bisect.bisect_right(times, t) - 1
+    return truth[i] if i >= 0 else None
+
+
+def estimation_errors(truth, positions, attitudes, origin_ned, t0: float, t1: float) -> dict:
+    """PX4 EKF2's estimate against sim_bridge's truth over [t0, t1], as flightctl scores its own
+    (flightctl.state_source.TruthScore): position in the EKF's local frame (the truth moved by the
+    EKF's GPS_GLOBAL_ORIGIN), horizontal and vertical error; tilt, the angle between the body z axes;
+    heading, the yaw difference.  p95 of each, with the number of samples."""
+    times = [r[0] for r in truth]
+    dh, dv, tilt, heading = [], [], [], []
+    for t, x, y, z in positions:
+        r = _truth_at(truth, times, t) if t0 <= t <= t1 else None
+        if r is None or not all(map(math.isfinite, (x, y, z))):
+            continue
+        dh.append(math.hypot(r[1] - origin_ned[0] - x, r[2] - origin_ned[1] - y))
+        dv.append(abs(r[3] - origin_ned[2] - z))
+    for t, q in attitudes:
+        r = _truth_at(truth, times, t) if t0 <= t <= t1 else None
+        if r is None or not all(map(math.isfinite, q)):
+            continue
+        q_true = euler_to_quat(r[4], r[5], r[8])
+        za, zb = quat_to_matrix(q), quat_to_matrix(q_true)
+        dot = za[0][2] * zb[0][2] + za[1][2] * zb[1][2] + za[2][2] * zb[2][2]
+        tilt.append(math.degrees(math.acos(max(-1.0, min(1.0, dot)))))
+        heading.append(abs(math.degrees(math.remainder(quat_to_euler(q)[2] - r[8], 2.0 * math.pi))))
+    return {"horizontal_p95_m": percentile(dh, 0.95), "vertical_p95_m": percentile(dv, 0.95),
+            "tilt_p95_deg": percentile(tilt, 0.95), "heading_p95_deg": percentile(heading, 0.95),
+            "position_samples": len(dh), "attitude_samples": len(tilt)}
 
 
 def fly(args) -> int:
@@ -340,6 +379,7 @@ def fly(args) -> int:
     result["origin_ned_m"] = origin_ned
     result["hold_error_p95_via_gps_origin_m"] = percentile([e[1] for e in errs_origin], 0.95)
     result["hold_estimate_error_p95_m"] = percentile([e[1] for e in est], 0.95)
+    result["estimation_error_hold"] = estimation_errors(truth, gcs.positions, gcs.attitudes, origin_ned, t0, t1)
     e3 = [e[1] for e in errs]
     hold_rows = [r for r in truth if t0 <= r[0] <= t1]
     tilt = [math.degrees(math.acos(min(1.0, math.cos(r[4]) * math.cos(r[5])))) for r in hold_rows]
@@ -355,7 +395,7 @@ def fly(args) -> int:
         "hold_tilt_p95_deg": percentile(tilt, 0.95),
         "touchdown": summary.get("touchdown"), "sim_bridge": {k: summary[k] for k in (
             "end", "steps", "freewheel_samples", "duration_s", "wall_s", "lockstep_timeouts", "missed_deadlines",
-            "commands", "autopilot", "message_interval_requests")},
+            "commands", "autopilot", "message_interval_requests", "roundtrip_us")},
         "statustext_warnings": [t for _, sev, t in gcs.statustexts if sev <= mavlink.MAV_SEVERITY_WARNING],
         "health_failures": health,
     })
@@ -369,6 +409,9 @@ def fly(args) -> int:
                                              f"max {result['hold_error_max_m']:.3f} m over {len(errs)} setpoints, {args.hold:g} s"),
             ("hold p95 via GPS_GLOBAL_ORIGIN", f"{result['hold_error_p95_via_gps_origin_m']:.3f} m (adds the GPS error at the EKF's start)"),
             ("PX4 estimate error p95 (hold)", f"{result['hold_estimate_error_p95_m']:.3f} m (truth vs LOCAL_POSITION_NED)"),
+            ("EKF2 estimation error p95 (hold)", "{horizontal_p95_m:.3f} m horizontal, {vertical_p95_m:.3f} m vertical, "
+                                                 "{tilt_p95_deg:.2f} deg tilt, {heading_p95_deg:.2f} deg heading"
+                                                 .format(**result["estimation_error_hold"])),
             ("hold p95 horizontal / vertical", f"{result['hold_horizontal_p95_m']:.3f} / {result['hold_vertical_p95_m']:.3f} m"),
             ("hold tilt p95", f"{result['hold_tilt_p95_deg']:.2f} deg"),
             ("landed and disarmed by itself", f"yes, at t = {t_disarm:.2f} s"),
