@@ -11,7 +11,7 @@ Flies, on ``sim_bridge --vehicle iris`` (lockstep, 250 Hz), for every scenario, 
   simulated time;
 - flightctl (the declared defaults with params/iris.params: the NN + DO controller with the
   translational learning loop), ground start, its own takeoff, then the same mission; it flies on
-  sim_bridge's ODOMETRY (``--sensors typical``: an estimator-output model, not its own EKF).
+  its own estimator (``--est ekf``, PX4's EKF2 defaults) on the same raw sensors as PX4.
 
 Scenarios: ``hover`` (2.5 m above the home for 30 s) and ``paper`` (the paper's trajectory, its
 first 40 s: the circle at 8 m and the descent to 2 m).  Winds: sim_bridge's ``none``, ``paper``
@@ -100,11 +100,11 @@ def fly_flightctl(scn: str, wind: str, seed: int, work: Path) -> dict:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a free loopback port
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    cmd = [sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(port), "--with-sim", "--lockstep", "--quiet",
+    cmd = [sys.executable, "-m", "flightctl.cli", "--est", "ekf", "--udp", str(port), "--with-sim", "--lockstep", "--quiet",
            "--gcs", "0", "--params", "params/iris.params", "--mission", mission_arg, "--summary-json", str(fc_json)]
     if scn == "paper":
         cmd += ["--duration", f"{8.0 + PAPER_S + 0.5:g}"]
-    cmd += ["--", "--vehicle", "iris", "--sensors", "typical", "--wind", wind, "--seed", str(seed),
+    cmd += ["--", "--vehicle", "iris", "--sensors", "raw", "--wind", wind, "--seed", str(seed),
             "--truth-log", str(truth_csv), "--summary-json", str(sim_json)]
     t0 = time.monotonic()
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)

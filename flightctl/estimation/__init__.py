@@ -34,8 +34,9 @@ departures).
   height sensor that is not the reference (EKF2_HGT_REF): EKF2 runs a separate one-state bias
   filter per height sensor beside the EKF; inside the EKF the offset is correlated properly with
   the height.
-- The barometer is the height reference by default (EKF2 defaults to GPS): over minutes the
-  barometer drifts centimetres, a single-frequency GPS receiver's vertical error wanders 0.3-1.5 m.
+- The height reference is EKF2's default, GPS (EKF2_HGT_REF 1), the barometer fused through its
+  offset state; on a single-frequency receiver whose vertical error wanders 0.3-1.5 m over minutes
+  the barometer (EKF2_HGT_REF 0) is the better reference.
 - Alignment is explicit: the filter starts only after EST_ALIGN_T of rest (never shorter than the
   horizon), with the tilt from the averaged accelerometer, the heading from the averaged
   magnetometer and the gyro bias from the averaged rate (EKF2 starts at zero bias and lets its
