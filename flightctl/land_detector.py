@@ -89,7 +89,11 @@ class LandDetector:
 
     def total_thrust(self, rotor_commands) -> float:
         """N: the rotors' commanded thrust (the motor curve of flightctl.geometry)."""
-        thrust = self.motor.thrust
+        motor = self.motor
+        if motor.kind == "quadratic" and len(rotor_commands) == 4:  # every step: unrolled T_max u^2
+            u0, u1, u2, u3 = rotor_commands
+            return motor.thrust_max * (u0 * u0 + u1 * u1 + u2 * u2 + u3 * u3)
+        thrust = motor.thrust
         return sum(thrust(u) for u in rotor_commands)
 
     def update(self, t: float, armed: bool, measurement, thrust_n: float, reference_climb_mps: float) -> LandState:

@@ -129,7 +129,9 @@ def bench_estimator(seconds: float = 84.0) -> dict:
 def bench_inprocess(ctrl, sim_params) -> float:
     start = time.perf_counter()
     result = run_flight(ctrl, sim_params, PaperTrajectory())
-    return result.duration_s / (time.perf_counter() - start)
+    # every simulated second the flight loop flew (the landing after the mission too), not only
+    # the scored ones
+    return result.loop_summary["duration_s"] / (time.perf_counter() - start)
 
 
 def fly(extra, tmp: Path, timeout: float = 300.0, ctrl_file=PAPER, sim_file=SIM_PAPER, est: str = "odometry"):
