@@ -119,6 +119,7 @@ class FlightLoop:
         self.unanswered_without_state = 0           # sensor samples answered before a state existed
         self._moving_since_us = None                # the estimator unaligned and the vehicle not at rest
         self._warned_not_at_rest = False
+        self._origin_sent = None                    # the local origin last told the vehicle (GPS_GLOBAL_ORIGIN)
         self._landed_since: float | None = 0.0      # loop time since which the detector says landed
         self._ground_since = 0.0                    # loop time GROUND was entered
         self._mission_ends_on_ground = self._mission_truncated = False
@@ -390,6 +391,10 @@ class FlightLoop:
         transport = self.transport
         if timed:
             compute_ns = time.perf_counter_ns() - compute_start
+        origin = self.state_source.origin
+        if origin is not self._origin_sent:  # a new local origin: told before this step's answer
+            self._origin_sent = origin
+            transport.heartbeat(modes.mode, modes.armed, origin)
         transport.send_step(time_usec, reference, commands, modes.armed, flown_mode in SCORED)
         if timed:
             sent_ns = transport.now_ns()
@@ -686,7 +691,7 @@ class FlightLoop:
                 now = clock()
                 period = HEARTBEAT_PERIOD_S if self.t0_usec is not None else 0.2  # knock often until answered
                 if now - last_heartbeat >= period:
-                    transport.heartbeat(self.modes.mode, self.armed)
+                    transport.heartbeat(self.modes.mode, self.armed, self.state_source.origin)
                     last_heartbeat = now
                 timeout = base_timeout
                 if self._last_state_clock is not None and not self._state_lost:  # wake for the state watchdog

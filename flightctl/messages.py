@@ -71,6 +71,13 @@ def heartbeat_fields(mode, armed: bool) -> tuple[int, int, int, int, int]:
     return MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, px4_mode(mode), status
 
 
+def global_origin_fields(origin: frames.Home, time_usec: int = 0) -> tuple[int, int, int, int]:
+    """GPS_GLOBAL_ORIGIN's (latitude degE7, longitude degE7, altitude mm AMSL, time_usec) of the
+    local frame's origin."""
+    lat, lon, alt = frames.ned_to_global_int((0.0, 0.0, 0.0), origin)
+    return lat, lon, alt, time_usec
+
+
 def target_fields(reference):
     """POSITION_TARGET_LOCAL_NED's position, velocity and acceleration (NED) of a reference."""
     return (frames.vec_nwu_to_ned(reference.position), frames.vec_nwu_to_ned(reference.velocity),

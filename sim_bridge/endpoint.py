@@ -36,6 +36,9 @@ Scoring: at every simulated sample that has a target, the error is the true posi
 minus the latest POSITION_TARGET_LOCAL_NED received (a controller sends the target before the
 command of the same sample; the whole received batch is read before the command is applied); a
 target with its position ignored (flightctl's while landing) scores nothing until the next one.
+The targets are in the autopilot's local frame: about the origin of its GPS_GLOBAL_ORIGIN once
+one arrived (PX4 and flightctl on its estimator send it: their origin is their first good GPS
+fix), about the home until then.
 """
 from __future__ import annotations
 
@@ -44,7 +47,8 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from flightctl.frames import PX4_SITL_HOME, Home, quat_nwu_to_ned, vec_ned_to_nwu, vec_nwu_to_ned
+from flightctl.frames import (PX4_SITL_HOME, Home, global_int_to_ned, quat_nwu_to_ned, vec_ned_to_nwu,
+                              vec_nwu_to_ned)
 from flightctl.rotations import quat_to_euler
 from flightctl.link import LinkClosedError, MavLink, mavlink
 from flightctl.loop_stats import RollingPercentiles
@@ -68,6 +72,7 @@ _ID_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _ID_TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 _ID_COMMAND_LONG = mavlink.MAVLINK_MSG_ID_COMMAND_LONG
 _ID_HSQ = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+_ID_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 _POSITION_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 _ZERO_COMMAND = ([0.0] * 4, False, False, False)
@@ -133,6 +138,8 @@ class VehicleEndpoint:
         self._hsq_interval_us = None
         # scoring
         self._target_nwu = None
+        self._origin_nwu = (0.0, 0.0, 0.0)  # the controller's local origin (GPS_GLOBAL_ORIGIN) about the home
+        self.origin_received = None
         self.targets = self._scored = self.saturated = 0
         self._sum_sq_position = 0.0
         self.truth_rows: list | None = None   # set to a list to record the truth per sample (--truth-log)
@@ -419,6 +426,11 @@ class VehicleEndpoint:
                     self._target_nwu = (None if msg.type_mask & _POSITION_IGNORED
                                         else vec_ned_to_nwu((msg.x, msg.y, msg.z)))
                     self.targets += 1
+            elif msg_id == _ID_ORIGIN:  # the frame of the targets: the autopilot's EKF origin
+                origin = vec_ned_to_nwu(global_int_to_ned(msg.latitude, msg.longitude, msg.altitude, self.config.home))
+                if self.origin_received is None or origin != self._origin_nwu:
+                    self._origin_nwu = origin
+                    self.origin_received = origin
             elif msg_id == _ID_COMMAND_LONG:
                 self._on_command_long(msg)
 
@@ -485,8 +497,10 @@ class VehicleEndpoint:
         """Score sample k, simulate it with the command, then send sample k + 1."""
         rotor_commands, _, saturated, armed = command
         plant = self.sim.plant
-        if self._target_nwu is not None:
-            error = math.dist(plant.position, self._target_nwu)
+        target = self._target_nwu
+        if target is not None:
+            o = self._origin_nwu
+            error = math.dist(plant.position, (target[0] + o[0], target[1] + o[1], target[2] + o[2]))
             self._sum_sq_position += error * error
             self._scored += 1
         if self.truth_rows is not None:
@@ -548,6 +562,7 @@ class VehicleEndpoint:
             "autopilot": self.autopilot,
             "message_interval_requests": self.message_intervals,
             "targets_received": self.targets,
+            "target_origin_nwu_m": None if self.origin_received is None else [round(c, 4) for c in self.origin_received],
             "dropped_packets": dict(self.link.dropped),
             "send_failures": self.link.send_failures,
             "command_loss": {"events": list(self.command_losses), "motors_cut": self._motors_cut},

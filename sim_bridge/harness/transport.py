@@ -175,8 +175,8 @@ class InProcessVehicle:
             self.saturated += 1
         self._pending = rotor
 
-    def heartbeat(self, mode, armed: bool) -> None:
-        pass
+    def heartbeat(self, mode, armed: bool, origin=None) -> None:
+        pass  # the runner scores in the flight's frame itself (sim_bridge.harness.runner)
 
     def counters(self) -> dict:
         out = {"stale_samples": 0, "resent_answers": 0, "stale_commands": self.stale_commands,

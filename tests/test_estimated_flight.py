@@ -1,0 +1,45 @@
+"""The README's first command on its own estimate, over MAVLink (issue 16): the bundled sim_bridge
+on raw sensors with the vehicle on the ground, flightctl aligns, arms, takes off, holds and lands
+on its EKF; GPS_GLOBAL_ORIGIN tells sim_bridge the frame of flightctl's targets, so both sides
+score the same flight; the figures are deterministic (lockstep, seeded sensors)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ports import free_port
+
+pytestmark = pytest.mark.e2e
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_the_default_flight_on_the_estimator_aligns_flies_lands_and_both_sides_agree(tmp_path):
+    fc_json, sim_json = tmp_path / "fc.json", tmp_path / "sim.json"
+    r = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+                        "--mission", "hover", "--duration", "10", "--gcs", "0", "--quiet",
+                        "--summary-json", str(fc_json), "--", "--summary-json", str(sim_json)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    fc, sim = json.loads(fc_json.read_text()), json.loads(sim_json.read_text())
+    assert fc["state_source"] == "ekf" and fc["estimator"]["aligned"] and fc["estimator"]["healthy"]
+    assert [new for _, new, _ in fc["mode_history"]] == ["ground", "takeoff", "mission", "land", "disarmed"]
+    assert fc["end"] == "completed"
+    # the targets are about flightctl's origin (its first good fix): sim_bridge was told, and its
+    # truth score is flightctl's (float32 targets against float64: within 0.5 %)
+    assert sim["target_origin_nwu_m"] is not None
+    assert sim["rmse_position"] == pytest.approx(fc["rmse_position"], rel=0.005)
+    e = fc["estimation_error"]
+    print(f"\nestimated hover: true RMSE {fc['rmse_position']:.5f} m, p95 {e['horizontal_p95_m']:.4f} m h, "
+          f"{e['vertical_p95_m']:.4f} m v, {e['tilt_p95_deg']:.3f} deg tilt, {e['heading_p95_deg']:.3f} deg heading, "
+          f"saturated {fc['saturation_fraction']:.4f}")
+    assert fc["rmse_position"] == pytest.approx(PINNED["rmse"], rel=0.03)
+    assert e["horizontal_p95_m"] == pytest.approx(PINNED["h"], rel=0.05)
+    assert e["vertical_p95_m"] == pytest.approx(PINNED["v"], rel=0.05)
+    assert e["tilt_p95_deg"] == pytest.approx(PINNED["tilt"], rel=0.05)
+    assert fc["saturation_fraction"] <= 0.01
+
+
+PINNED = {"rmse": 0.08182, "h": 0.0411, "v": 0.1018, "tilt": 1.018}  # measured 2026-12-17, defaults, seed 0
