@@ -88,7 +88,7 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           " position loops do; the command filter and the attitude loop run at the full control rate."
           " A value that does not divide the rate flown is refused at start (250 divides the 250 Hz of"
           " lockstep and the 1 kHz in process)."),
-    _real("TRN_FLT_BW", 12.0, 1.0, 200.0, "rad/s",
+    _real("TRN_FLT_BW", 15.0, 1.0, 200.0, "rad/s",
           "Bandwidth of the critically damped command filter before the attitude loop"),
     _int("TRN_HIDDEN", 20, 1, 200, "-", "Hidden sigmoid units of the translational ELM", reboot=True),
     _int("TRN_SEED", 2, 0, 1000000, "-", "Seed of the translational ELM's input weights", reboot=True),

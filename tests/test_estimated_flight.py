@@ -42,4 +42,4 @@ def test_the_default_flight_on_the_estimator_aligns_flies_lands_and_both_sides_a
     assert fc["saturation_fraction"] <= 0.01
 
 
-PINNED = {"rmse": 0.08182, "h": 0.0411, "v": 0.1018, "tilt": 1.018}  # measured 2026-12-17, defaults, seed 0
+PINNED = {"rmse": 0.08165, "h": 0.0456, "v": 0.1018, "tilt": 0.916}  # measured 2026-12-17, defaults, seed 0

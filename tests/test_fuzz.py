@@ -39,7 +39,7 @@ def test_fuzzing_both_ports_every_bad_packet_is_counted_and_the_flight_is_unchan
     assert sim["counted"] == sim["sent"] > 0
     rmse = r["rmse_position"]
     assert rmse["fuzzed_fc"] == rmse["clean_fc"] and rmse["fuzzed_sim"] == rmse["clean_sim"]
-    assert rmse["clean_fc"] == pytest.approx(0.0022840, rel=0.02)  # deterministic: the defaults' first 8 s
+    assert rmse["clean_fc"] == pytest.approx(0.0015951, rel=0.02)  # deterministic: the defaults' first 8 s
 
 
 def test_one_bad_datagram_is_one_count_whatever_is_in_it():

@@ -87,7 +87,7 @@ def test_in_process_and_mavlink_lockstep_flights_are_the_same_flight(tmp_path, k
     assert fc["rmse_xi"] == inproc.loop_summary["rmse_xi"]
     assert truth["rmse_position"] == pytest.approx(inproc.rmse_position, rel=1e-6)
     # and the figures themselves (deterministic): pinned to 1 %
-    expected = {"paper": 0.051631, "default": 0.0018206}[kind]
+    expected = {"paper": 0.051631, "default": 0.0015593}[kind]
     assert inproc.rmse_position == pytest.approx(expected, rel=0.01)
     # the rate flown is the rate the controller is told: the translational loop (defaults:
     # TRN_EN 1, TRN_RATE_HZ 250) takes one update per 250 Hz step, over MAVLink too

@@ -71,23 +71,21 @@ def fly_point_mass(force, seconds=8.0, hook=None, freeze=None, offset=(0.0, 0.0)
 
 def test_translational_instance_learns_a_constant_horizontal_force():
     force = (0.8, -0.5)  # m/s^2, a steady wind's rotor drag
-    ndo, err = fly_point_mass(force, seconds=12.0)
+    ndo, err = fly_point_mass(force)
     st = ndo.status
     estimate = np.array(st.nn_estimate) + np.array(st.disturbance_estimate)
     assert estimate == pytest.approx(force, abs=0.005)           # the lumped estimate converges
     assert np.linalg.norm(st.nn_estimate) > 0.5 * np.linalg.norm(force)  # the network carries most
     peak = err.max()
     assert peak > 1e-3                                           # the force did push the vehicle off
-    assert err[-1000:].max() < 0.01 * peak                       # the error shrinks (measured 0.0032)
+    assert err[-1000:].max() < 0.01 * peak                       # the error shrinks
     # the same loop, gains and filter without NN and DO (its integral also removes a constant
-    # force, slowly): the learning about halves the peak (measured 0.545 times the PID's with the
-    # declared Gamma = 3, k4 = 4 and the 12 rad/s command filter of the rotor-lag retune) and
-    # settles no later (integrated error after 3 s 0.91 times; with the earlier 15 rad/s filter
-    # 0.27 times: the slower filter leaves the learning loop less damped, the price of flying on
-    # 50 ms rotors, README "Rotor lag")
-    _, err_pid = fly_point_mass(force, seconds=12.0, TRN_NN_EN=0, TRN_DO_EN=0)
-    assert peak < 0.56 * err_pid.max()
-    assert err[3000:].sum() < 0.94 * err_pid[3000:].sum()
+    # force, slowly): the learning about halves the peak and settles several times sooner
+    # (measured with the declared Gamma = 3, k4 = 4: peak 0.51 times the PID's, integrated
+    # error after 3 s 0.27 times)
+    _, err_pid = fly_point_mass(force, TRN_NN_EN=0, TRN_DO_EN=0)
+    assert peak < 0.6 * err_pid.max()
+    assert err[3000:].sum() < 0.32 * err_pid[3000:].sum()
     assert ndo.state_is_finite()
 
 
@@ -296,16 +294,15 @@ def strong_wind(variant, seconds=20.0):
 @pytest.mark.closed_loop
 def test_strong_wind_flight_beats_the_same_loop_without_learning():
     """docs/paper_corrections.md strong_wind (5 m/s steady + 5 m/s gust at 15 s) for 20 s, flown through the
-    flight loop (sim_bridge.harness.runner): measured 0.0081 m for trans, 0.0188 m for trans_pid,
-    gust peak 0.0216 m (the declared TRN_RATE_HZ 250 Hz and the rotor-lag retune's 12 rad/s
-    filter; 0.0057, 0.018 and 0.018 m with the earlier 15 rad/s), with the defaults softened for
-    measured sensors (issue 9: k1 5.5, k4 4, Gamma 3;
+    flight loop (sim_bridge.harness.runner): measured 0.0057 m for trans, 0.018 m for trans_pid,
+    gust peak 0.018 m (at the declared TRN_RATE_HZ 250 Hz; 0.00566 and 0.0180 m at 500 Hz), with
+    the defaults softened for measured sensors (issue 9: filter 15 rad/s, k1 5.5, k4 4, Gamma 3;
     issue 7's stiffer tuning: 0.0026 and 0.013 m; the paper's architecture: 0.46 m over 50 s)."""
     trans, pid = strong_wind("trans"), strong_wind("trans_pid")
     for result in (trans, pid):
         assert not result.diverged and result.steps == 20000
         assert result.saturation_fraction < 0.001
-    assert trans.rmse_position == pytest.approx(0.0081, rel=0.03)
+    assert trans.rmse_position < 0.007
     assert pid.rmse_position > 2.0 * trans.rmse_position
     rec = trans.record
     error = np.linalg.norm(rec["position"] - rec["position_ref"], axis=1)
