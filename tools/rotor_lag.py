@@ -11,7 +11,9 @@ controller can be given, with three tunings:
   on roll/pitch, z k1 20, k2 10, k3 5, TRN_FLT_BW 15, no command lead);
 - ``defaults``: the declared defaults (the inner loop softened, the command lead MOT_TAU 0.05 s to
   MOT_TAU_RESP 0.015 s, flightctl.control.model.RotorLagLead);
-- ``no_lead``: the declared defaults with the lead off (MOT_TAU 0).
+- ``no_lead``: the declared defaults with the lead off (MOT_TAU 0);
+- ``filter_12``: the declared defaults with the translational command filter at 12 rad/s
+  (TRN_FLT_BW; 15 by default), what typical noise on 50 ms rotors wants.
 
 States: ``truth`` (the perfect state, as the paper's figures), ``typical`` (the estimator-output
 model at typical noise and 5 ms delay, SIM_EP_*), ``ekf`` (flightctl's own estimator on the raw
@@ -40,6 +42,7 @@ TUNINGS = {
                "NDO_K3_THE": 20.0, "TRN_FLT_BW": 15.0, "MOT_TAU": 0.0},
     "defaults": {},
     "no_lead": {"MOT_TAU": 0.0},
+    "filter_12": {"TRN_FLT_BW": 12.0},
 }
 STATES = ("truth", "typical", "ekf")
 TAUS_S = (0.0, 0.0125, 0.025, 0.05)
@@ -67,7 +70,7 @@ def fly(task):
 def main(argv=None) -> int:
     ap = cli_args.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tunings", default=",".join(TUNINGS), help=f"comma list of {', '.join(TUNINGS)}")
+    ap.add_argument("--tunings", default="before,defaults,no_lead", help=f"comma list of {', '.join(TUNINGS)} (default: the first three)")
     ap.add_argument("--states", default=",".join(STATES), help=f"comma list of {', '.join(STATES)}")
     ap.add_argument("--taus", default=",".join(f"{t:g}" for t in TAUS_S),
                     help="comma list of rotor time constants SIM_MOT_TAU in s (default 0,0.0125,0.025,0.05)")

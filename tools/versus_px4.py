@@ -74,7 +74,7 @@ def score(truth, reference, t_start: float, length: float, offset=(0.0, 0.0, 0.0
     """truth rows (t, x, y, z NED, roll, pitch, u, armed) against reference(t - t_start) (NWU),
     over [t_start, t_start + length]; ``offset`` (NED) moves the reference into sim_bridge's frame."""
     sq, tilt, sat, n = 0.0, [], 0, 0
-    for t, x, y, z, roll, pitch, u, armed in truth:
+    for t, x, y, z, roll, pitch, u, armed, *_ in truth:
         if not t_start <= t <= t_start + length:
             continue
         r = ned(reference.sample(t - t_start).position)
