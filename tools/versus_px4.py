@@ -26,6 +26,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -38,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from flightctl.link import mavlink  # noqa: E402
+from flightctl.frames import vec_nwu_to_ned  # noqa: E402
 from flightctl.trajectory import PaperTrajectory  # noqa: E402
 from flightctl import cli_args  # noqa: E402
 
@@ -104,6 +106,8 @@ def fly_flightctl(scn: str, wind: str, seed: int, work: Path) -> dict:
            "--gcs", "0", "--params", "params/iris.params", "--mission", mission_arg, "--summary-json", str(fc_json)]
     if scn == "paper":
         cmd += ["--duration", f"{8.0 + PAPER_S + 0.5:g}"]
+    else:  # the hover mission flown, then land (a mission ending in the air holds for ever)
+        cmd += ["--then", "land"]
     cmd += ["--", "--vehicle", "iris", "--sensors", "raw", "--wind", wind, "--seed", str(seed),
             "--truth-log", str(truth_csv), "--summary-json", str(sim_json)]
     t0 = time.monotonic()
@@ -118,8 +122,14 @@ def fly_flightctl(scn: str, wind: str, seed: int, work: Path) -> dict:
             break
     if start is None:
         return {"ok": False, "why": f"no mission phase ({fc['end']}: {fc['end_message']}; {out.stderr[-300:]})", "wall_s": wall}
-    t_first = truth[0][0]  # flightctl's loop time 0 is the first sample it flew (one freewheeling period)
-    s = score(truth, mission(scn), t_first + start, window_of(scn))
+    # flightctl's loop time 0 is the first sample it had a state for: on its estimator, after the
+    # samples it answered while aligning (one truth row per sample, the first freewheeling)
+    t_first = truth[min(int(fc.get("unanswered_without_state") or 0), len(truth) - 1)][0]
+    # flightctl flies in its estimator's frame, about its first good GPS fix (where it stood), as
+    # PX4 does: the origin it sent (GPS_GLOBAL_ORIGIN), in sim_bridge's NED, moves the reference
+    origin = json.loads(sim_json.read_text()).get("target_origin_nwu_m") or (0.0, 0.0, 0.0)
+    offset = vec_nwu_to_ned(origin)
+    s = score(truth, mission(scn), t_first + start, window_of(scn), offset)
     s.update({"ok": True, "wall_s": wall, "end": fc["end"]})
     return s
 
@@ -128,6 +138,8 @@ def fly_flightctl(scn: str, wind: str, seed: int, work: Path) -> dict:
 
 def fly_px4(px4: Path, scn: str, wind: str, seed: int, work: Path, instance: int = 0) -> dict:
     work.mkdir(parents=True, exist_ok=True)
+    if (work / "px4").exists():  # a run again into the same --out: PX4 starts from a fresh work dir
+        shutil.rmtree(work / "px4")
     args = SimpleNamespace(instance=instance, sensors="raw", timeout=30.0, realtime=False,
                            sim_args=["--wind", wind, "--seed", str(seed)])
     sim = proc = gcs = None
