@@ -394,7 +394,8 @@ class FlightLoop:
         origin = self.state_source.origin
         if origin is not self._origin_sent:  # a new local origin: told before this step's answer
             self._origin_sent = origin
-            transport.heartbeat(modes.mode, modes.armed, origin)
+            if origin is not None:
+                transport.send_origin(origin)
         transport.send_step(time_usec, reference, commands, modes.armed, flown_mode in SCORED)
         if timed:
             sent_ns = transport.now_ns()
@@ -691,7 +692,9 @@ class FlightLoop:
                 now = clock()
                 period = HEARTBEAT_PERIOD_S if self.t0_usec is not None else 0.2  # knock often until answered
                 if now - last_heartbeat >= period:
-                    transport.heartbeat(self.modes.mode, self.armed, self.state_source.origin)
+                    transport.heartbeat(self.modes.mode, self.armed)
+                    if self._origin_sent is not None:  # again with every HEARTBEAT, as PX4
+                        transport.send_origin(self._origin_sent)
                     last_heartbeat = now
                 timeout = base_timeout
                 if self._last_state_clock is not None and not self._state_lost:  # wake for the state watchdog

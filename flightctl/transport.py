@@ -44,10 +44,13 @@ class Transport(Protocol):
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
         """Rotor commands outside a step (failsafe thrust, motors to zero now)."""
 
-    def heartbeat(self, mode, armed: bool, origin=None) -> None:
-        """Our HEARTBEAT on the vehicle link for flight mode ``mode`` (nothing to do in process);
-        with ``origin`` (flightctl.frames.Home, the local frame's origin once the estimator has one)
-        also GPS_GLOBAL_ORIGIN, as PX4 sends it, so a simulator can score our local targets."""
+    def heartbeat(self, mode, armed: bool) -> None:
+        """Our HEARTBEAT on the vehicle link for flight mode ``mode`` (nothing to do in process)."""
+
+    def send_origin(self, origin) -> None:
+        """The local frame's origin (flightctl.frames.Home, once the estimator has one) as PX4
+        sends it, GPS_GLOBAL_ORIGIN, so a simulator can score our local targets (nothing to do in
+        process: the harness asks the loop)."""
 
     def counters(self) -> dict:
         """What the transport counted, for the summary."""

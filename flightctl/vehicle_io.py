@@ -134,14 +134,14 @@ class MavlinkVehicle:
         self.link.send_batch(batch)  # one datagram
         self._last_answer = (time_usec, time.monotonic(), batch)
 
-    def heartbeat(self, mode, armed: bool, origin=None) -> None:
-        """Our HEARTBEAT (flightctl.messages.heartbeat_fields: PX4's mode encoding, CRITICAL in
-        failsafe); with the estimator's ``origin`` GPS_GLOBAL_ORIGIN too (PX4 sends it once its
-        EKF has an origin): the frame our POSITION_TARGET_LOCAL_NED are in."""
-        mav = self.link.mav
-        self.link.send(mav.heartbeat_encode(*messages.heartbeat_fields(mode, armed)))
-        if origin is not None:
-            self.link.send(mav.gps_global_origin_encode(*messages.global_origin_fields(origin)))
+    def heartbeat(self, mode, armed: bool) -> None:
+        """Our HEARTBEAT (flightctl.messages.heartbeat_fields: PX4's mode encoding, CRITICAL in failsafe)."""
+        self.link.send(self.link.mav.heartbeat_encode(*messages.heartbeat_fields(mode, armed)))
+
+    def send_origin(self, origin) -> None:
+        """GPS_GLOBAL_ORIGIN of the estimator's ``origin`` (PX4 sends it once its EKF has an
+        origin): the frame our POSITION_TARGET_LOCAL_NED are in."""
+        self.link.send(self.link.mav.gps_global_origin_encode(*messages.global_origin_fields(origin)))
 
     def counters(self) -> dict:
         return {"stale_samples": self.stale_samples, "resent_answers": self.resent_answers,

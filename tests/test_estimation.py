@@ -17,7 +17,8 @@ from flightctl.constants import GRAVITY_MPS2
 from flightctl.estimation import (EST_DECLARATIONS, BaroSample, Estimator, GpsFix, ImuSample, MagSample,
                                   estimator_params)
 from flightctl.estimation.buffers import ImuDownSampler, OutputPredictor
-from flightctl.estimation.ekf import ErrorStateEkf, quat_exp, quat_mul, rotation_error
+from flightctl.estimation.ekf import ErrorStateEkf, quat_exp, rotation_error
+from flightctl.rotations import quat_multiply
 from flightctl.estimation.params import EstimatorConfig
 from flightctl.frames import (quat_ned_to_nwu, quat_nwu_to_ned, rates_flu_to_frd, rates_frd_to_flu, vec_flu_to_frd,
                               vec_ned_to_nwu)
@@ -123,7 +124,7 @@ def test_magnetometer_heading_row_is_the_jacobian():
         dtheta = [0.0, 0.0, 0.0]
         dtheta[axis] = h
         # q_true = exp(dtheta) q_est  ->  q_est = exp(-dtheta) q_true
-        q_est = quat_mul(quat_exp(*(-x for x in dtheta)), q_true)
+        q_est = quat_multiply(quat_exp(*(-x for x in dtheta)), q_true)
         observed = -(_numeric_heading(q_est, m_body) - heading) / h  # d - heading, d fixed
         assert observed == pytest.approx(analytic, rel=1e-4, abs=1e-6)
 
@@ -653,6 +654,12 @@ def test_realistic_flight_on_the_briefs_gps(seed):
     0.3 deg; heading: at most tan(I) (2.1) x that plus 1 deg."""
     r = realistic(seed, BRIEF_GPS)
     assert 0.8 * r["gps_horizontal"] <= r["horizontal_abs"] <= 1.2 * r["gps_horizontal"]
+    assert_height_and_attitude_at_their_floors(r)
+
+
+def assert_height_and_attitude_at_their_floors(r):
+    """Vertical within 0.07 m of the barometer's own drift; tilt within 1.3 x the unobservable
+    |b_h| / g + 0.3 deg, heading within tan(I) (2.1) x that + 1 deg; healthy."""
     assert r["vertical"] <= r["baro_floor"] + 0.07
     assert r["tilt_deg"] <= 1.3 * r["tilt_floor_deg"] + 0.3
     assert r["heading_deg"] <= 2.1 * r["tilt_floor_deg"] + 1.0
@@ -669,10 +676,7 @@ def test_realistic_flight_on_a_gazebo_class_gps(seed):
     heading as above."""
     r = realistic(seed, GAZEBO_GPS)
     assert r["horizontal_abs"] <= 0.07 and r["horizontal"] <= 0.07  # the issue's 0.10 m, pinned tighter
-    assert r["vertical"] <= r["baro_floor"] + 0.07
-    assert r["tilt_deg"] <= 1.3 * r["tilt_floor_deg"] + 0.3
-    assert r["heading_deg"] <= 2.1 * r["tilt_floor_deg"] + 1.0
-    assert r["healthy"]
+    assert_height_and_attitude_at_their_floors(r)
 
 
 @pytest.mark.physics

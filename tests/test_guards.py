@@ -119,14 +119,19 @@ def fly(corrupt=None, steps=100, params=None, mission=None, initial=None, hook=N
     loop = FlightLoop(MavlinkVehicle(vehicle, lockstep=True), params or paper_params(), mission,
                       LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True), gcs=gcs)
     if hook is not None:
-        original = loop._act
-
-        def act(sample, received_ns):
-            hook(loop, sample)
-            original(sample, received_ns)
-        loop._act = act
+        hook_every_step(loop, hook)
     summary = loop.run()
     return loop, vehicle, gcs, summary
+
+
+def hook_every_step(loop, hook):
+    """Call ``hook(loop, sample)`` before the loop acts on each state sample."""
+    original = loop._act
+
+    def act(sample, received_ns):
+        hook(loop, sample)
+        original(sample, received_ns)
+    loop._act = act
 
 
 def odometry_of(msgs):
@@ -441,12 +446,7 @@ def test_reboot_required_changes_while_disarmed_rebuild_the_controller_and_the_f
     gcs = FakeGcs()
     loop = FlightLoop(MavlinkVehicle(vehicle, lockstep=True), paper_params(), Hover((0.0, 0.0, 1.0), 60.0),
                       LoopOptions(lockstep=True, rate_hz=RATE_HZ, quiet=True, auto_arm=False), gcs=gcs)
-    original = loop._act
-
-    def act(sample, received_ns):
-        hook(loop, sample)
-        original(sample, received_ns)
-    loop._act = act
+    hook_every_step(loop, hook)
     summary = loop.run()
     assert seen["after"] is not seen["before"] and seen["after"] is loop.controller
     assert loop.controller.inner.weights.shape[0] == 30 and loop.controller.params["NN_SEED"] == 7

@@ -37,20 +37,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
 
 from flightctl import cli_args  # noqa: E402
 from sim_bridge.harness.ports import free_port  # noqa: E402
+from px4_sitl import percentile  # noqa: E402  (exact p-th percentile, as PX4's side is scored)
 
 KEYS = ("horizontal_p95_m", "vertical_p95_m", "tilt_p95_deg", "heading_p95_deg")
-
-
-def percentile(values, q: float) -> float:
-    if not values:
-        return float("nan")
-    v = sorted(values)
-    i = (len(v) - 1) * q
-    lo, hi = math.floor(i), math.ceil(i)
-    return v[lo] + (v[hi] - v[lo]) * (i - lo)
 
 
 def fly_px4(args, seed: int, out: Path) -> dict:

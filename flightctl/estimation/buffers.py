@@ -20,8 +20,8 @@ import math
 from collections import deque
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.estimation.ekf import quat_exp, quat_mul, quat_unit, rotation_error
-from flightctl.rotations import quat_to_matrix
+from flightctl.estimation.ekf import quat_exp, quat_unit, rotation_error
+from flightctl.rotations import quat_conjugate, quat_multiply, quat_to_matrix
 
 
 class ImuEntry:
@@ -221,7 +221,7 @@ class OutputPredictor:
         self.dt_ekf_avg = dt_ekf if self.dt_ekf_avg == 0.0 else 0.8 * self.dt_ekf_avg + 0.2 * dt_ekf
         _, q_old, v_old, p_old = self._hist[0]
         # attitude: body-frame delta angle rotating the output towards the filter, spread over the delay
-        w, x, y, z = quat_mul((q_ekf[0], -q_ekf[1], -q_ekf[2], -q_ekf[3]), q_old)
+        w, x, y, z = quat_multiply(quat_conjugate(q_ekf), q_old)
         s = -2.0 if w >= 0.0 else 2.0
         delay = max((self.time_us - time_delayed_us) * 1e-6, self.dt_imu_avg)
         gain = 0.5 * self.dt_imu_avg / delay if delay > 0.0 else 0.0

@@ -39,22 +39,13 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.rotations import quat_to_matrix
+from flightctl.rotations import quat_conjugate, quat_multiply, quat_to_matrix
 
 N_STATES = 16
 TH, VEL, POS, BG, BA, HB = 0, 3, 6, 9, 12, 15
 STATE_NAMES = ("th_n", "th_e", "th_d", "vn", "ve", "vd", "pn", "pe", "pd",
                "bgx", "bgy", "bgz", "bax", "bay", "baz", "hb")
 SYMMETRISE_EVERY = 8  # covariance predictions between explicit symmetrisations
-
-
-def quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
 
 
 def quat_exp(rx: float, ry: float, rz: float):
@@ -77,7 +68,7 @@ def quat_unit(q):
 
 def rotation_error(q_from, q_to):
     """The earth-frame rotation vector e with q_to = exp(e) q_from (small-angle sign handled)."""
-    w, x, y, z = quat_mul(q_to, (q_from[0], -q_from[1], -q_from[2], -q_from[3]))
+    w, x, y, z = quat_multiply(q_to, quat_conjugate(q_from))
     s = 2.0 if w >= 0.0 else -2.0
     return (s * x, s * y, s * z)
 
@@ -150,7 +141,7 @@ class ErrorStateEkf:
             e = (1.0 - a2 * (0.125 - a2 * (1.0 / 384.0)), k * rx, k * ry, k * rz)
         else:
             e = quat_exp(rx, ry, rz)
-        self.q = quat_unit(quat_mul(self.q, e))
+        self.q = quat_unit(quat_multiply(self.q, e))
         self.R = quat_to_matrix(self.q)
 
         # covariance: F = I + dt * (blocks), P = F P F^T + Q
@@ -277,7 +268,7 @@ class ErrorStateEkf:
         else:
             e = quat_exp(rx, ry, rz)
         # exp(dtheta) is unit to fourth order: the product is renormalised at the next prediction
-        self.q = quat_mul(e, self.q)
+        self.q = quat_multiply(e, self.q)
         self.R = quat_to_matrix(self.q)
         v, p, bg, ba = self.v, self.p, self.bg, self.ba
         v[0] += dx[3]

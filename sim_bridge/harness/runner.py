@@ -170,16 +170,18 @@ class _TruthScore:
         self.diverged = False
         self._last_thrusts = None
         self.recorder = _Recorder(controller_params) if record else None
-        self.local_origin = lambda: None   # the flight's local origin (frames.Home), when not the home
-        self._offset = None                # that origin in the plant's frame (NWU, m)
+        self.local_origin = None   # a callable giving the flight's local origin (frames.Home), when not the home
+        self._offset = None        # that origin in the plant's frame (NWU, m)
 
     def _origin_offset(self):
         """Where the flight's local origin lies in the plant's frame: an estimated flight's
         references are about the estimator's origin (its first good GPS fix, PX4's initReference),
         a GPS error away from the simulation's home; the plant is scored in that frame."""
         if self._offset is None:
-            origin = self.local_origin()
+            origin = self.local_origin() if self.local_origin is not None else None
             if origin is None:
+                if self.local_origin is None:
+                    self._offset = (0.0, 0.0, 0.0)  # the home: fixed for the flight
                 return (0.0, 0.0, 0.0)
             home = self.transport.home
             self._offset = frames.vec_ned_to_nwu(

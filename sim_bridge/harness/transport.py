@@ -175,7 +175,10 @@ class InProcessVehicle:
             self.saturated += 1
         self._pending = rotor
 
-    def heartbeat(self, mode, armed: bool, origin=None) -> None:
+    def heartbeat(self, mode, armed: bool) -> None:
+        pass
+
+    def send_origin(self, origin) -> None:
         pass  # the runner scores in the flight's frame itself (sim_bridge.harness.runner)
 
     def counters(self) -> dict:
