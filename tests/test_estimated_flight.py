@@ -43,3 +43,40 @@ def test_the_default_flight_on_the_estimator_aligns_flies_lands_and_both_sides_a
 
 
 PINNED = {"rmse": 0.08165, "h": 0.0456, "v": 0.1018, "tilt": 0.916}  # measured 2026-12-17, defaults, seed 0
+
+
+def test_an_airborne_simulator_is_said_to_be_not_at_rest_and_flightctl_stays_disarmed(tmp_path):
+    """sim_bridge's default (the paper's vehicle in the air) against flightctl's default estimator:
+    the estimator cannot align, flightctl says so once and never arms (the vehicle falls, as with
+    PX4); it is stopped by PID once it said so."""
+    import signal
+    import time
+    port = free_port()
+    sim = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "--udp", str(port), "--lockstep", "--quiet",
+                            "--sensors", "raw", "--timeout", "30"], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(0.5)
+    fc = subprocess.Popen([sys.executable, "-m", "flightctl.cli", "--udp", str(port), "--lockstep", "--gcs", "0"],
+                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = fc.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "not at rest" in line:
+                break
+    finally:
+        fc.send_signal(signal.SIGINT)
+        try:
+            fc.wait(20)
+        finally:
+            if fc.poll() is None:
+                fc.kill()
+            sim.kill()
+            sim.wait(10)
+    text = "".join(lines)
+    assert "not at rest" in text and "--start ground" in text, text[-2000:]
+    assert "-> ground" not in text and "armed on the ground" not in text, text[-2000:]  # never armed

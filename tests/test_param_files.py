@@ -176,3 +176,25 @@ def test_ground_station_tunes_a_flying_controller(tmp_path):
     assert len(after) > 0 and np.all(after == 0.0)       # off from the very next step
     assert np.any(before[-50:] != 0.0)                    # and it was on until then
     assert math.isfinite(t_change)
+
+
+def test_repeated_params_files_load_in_order(tmp_path):
+    """`flightctl --params A --params B`: a vehicle, then a sensor profile; the later file wins
+    where both set a parameter, the earlier one stays where only it does."""
+    from flightctl.cli import build_parser, prepare_flight
+    vehicle, profile = tmp_path / "vehicle.params", tmp_path / "profile.params"
+    vehicle.write_text("1\t1\tEKF2_GPS_P_NOISE\t0.3\t9\n1\t1\tEKF2_BARO_NOISE\t2.0\t9\n")
+    profile.write_text("1\t1\tEKF2_GPS_P_NOISE\t0.05\t9\n")
+    args = build_parser().parse_args(["--udp", "14999", "--params", str(vehicle), "--params", str(profile)])
+    params, *_ = prepare_flight(args)
+    assert params["EKF2_GPS_P_NOISE"] == pytest.approx(0.05) and params["EKF2_BARO_NOISE"] == pytest.approx(2.0)
+    args = build_parser().parse_args(["--udp", "14999", "--params", str(profile), "--params", str(vehicle)])
+    params, *_ = prepare_flight(args)
+    assert params["EKF2_GPS_P_NOISE"] == pytest.approx(0.3)
+
+
+def test_the_gazebo_sensor_profile_sets_only_the_estimator_noise():
+    p = default_params()
+    p.load(ROOT / "params" / "gazebo_sensors.params", compid=1)
+    changed = {k for k, v in p.as_dict().items() if v != default_params()[k]}
+    assert changed == {"EKF2_GPS_P_NOISE", "EKF2_GPS_V_NOISE", "EKF2_BARO_NOISE"}
