@@ -138,8 +138,7 @@ class VehicleEndpoint:
         self._hsq_interval_us = None
         # scoring
         self._target_nwu = None
-        self._origin_nwu = (0.0, 0.0, 0.0)  # the controller's local origin (GPS_GLOBAL_ORIGIN) about the home
-        self.origin_received = None
+        self.origin_nwu = None  # the controller's local origin (GPS_GLOBAL_ORIGIN) about the home, once sent
         self.targets = self._scored = self.saturated = 0
         self._sum_sq_position = 0.0
         self.truth_rows: list | None = None   # set to a list to record the truth per sample (--truth-log)
@@ -427,10 +426,8 @@ class VehicleEndpoint:
                                         else vec_ned_to_nwu((msg.x, msg.y, msg.z)))
                     self.targets += 1
             elif msg_id == _ID_ORIGIN:  # the frame of the targets: the autopilot's EKF origin
-                origin = vec_ned_to_nwu(global_int_to_ned(msg.latitude, msg.longitude, msg.altitude, self.config.home))
-                if self.origin_received is None or origin != self._origin_nwu:
-                    self._origin_nwu = origin
-                    self.origin_received = origin
+                self.origin_nwu = vec_ned_to_nwu(global_int_to_ned(msg.latitude, msg.longitude, msg.altitude,
+                                                                   self.config.home))
             elif msg_id == _ID_COMMAND_LONG:
                 self._on_command_long(msg)
 
@@ -499,8 +496,10 @@ class VehicleEndpoint:
         plant = self.sim.plant
         target = self._target_nwu
         if target is not None:
-            o = self._origin_nwu
-            error = math.dist(plant.position, (target[0] + o[0], target[1] + o[1], target[2] + o[2]))
+            o = self.origin_nwu
+            if o is not None:
+                target = (target[0] + o[0], target[1] + o[1], target[2] + o[2])
+            error = math.dist(plant.position, target)
             self._sum_sq_position += error * error
             self._scored += 1
         if self.truth_rows is not None:
@@ -562,7 +561,7 @@ class VehicleEndpoint:
             "autopilot": self.autopilot,
             "message_interval_requests": self.message_intervals,
             "targets_received": self.targets,
-            "target_origin_nwu_m": None if self.origin_received is None else [round(c, 4) for c in self.origin_received],
+            "target_origin_nwu_m": None if self.origin_nwu is None else [round(c, 4) for c in self.origin_nwu],
             "dropped_packets": dict(self.link.dropped),
             "send_failures": self.link.send_failures,
             "command_loss": {"events": list(self.command_losses), "motors_cut": self._motors_cut},

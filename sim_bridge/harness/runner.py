@@ -153,7 +153,7 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
                       observers=[score, *observers],
                       controller_factory=lambda params: make_controller(controller, params, px4_gains))
     if state_source == "ekf":  # the flight's frame is the estimator's: its origin is its first good fix
-        score.local_origin = lambda: loop.state_source.origin
+        score.follow_origin(lambda: loop.state_source.origin)
     summary = loop.run()
     return score.result(dt, sim, summary)
 
@@ -170,18 +170,19 @@ class _TruthScore:
         self.diverged = False
         self._last_thrusts = None
         self.recorder = _Recorder(controller_params) if record else None
-        self.local_origin = None   # a callable giving the flight's local origin (frames.Home), when not the home
-        self._offset = None        # that origin in the plant's frame (NWU, m)
+        self._local_origin = None        # a callable: the flight's local origin (frames.Home) or None yet
+        self._offset = (0.0, 0.0, 0.0)   # that origin in the plant's frame (NWU, m); the home by default
+
+    def follow_origin(self, local_origin) -> None:
+        """Score in the frame of ``local_origin()``: an estimated flight's references are about the
+        estimator's origin (its first good GPS fix, PX4's initReference), a GPS error away from the
+        simulation's home."""
+        self._local_origin, self._offset = local_origin, None
 
     def _origin_offset(self):
-        """Where the flight's local origin lies in the plant's frame: an estimated flight's
-        references are about the estimator's origin (its first good GPS fix, PX4's initReference),
-        a GPS error away from the simulation's home; the plant is scored in that frame."""
         if self._offset is None:
-            origin = self.local_origin() if self.local_origin is not None else None
-            if origin is None:
-                if self.local_origin is None:
-                    self._offset = (0.0, 0.0, 0.0)  # the home: fixed for the flight
+            origin = self._local_origin()
+            if origin is None:  # not yet (the vehicle is still aligning: nothing is scored)
                 return (0.0, 0.0, 0.0)
             home = self.transport.home
             self._offset = frames.vec_ned_to_nwu(
