@@ -182,8 +182,10 @@ def check_paths(ap, inputs=(), output_files=(), output_dirs=()) -> None:
 
 
 def write_text_atomically(path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file: never a half-written file."""
+    """Write ``text`` to ``path`` through a temporary file: never a half-written file.  Missing
+    directories are made (check_paths allowed them: ``make_parents``)."""
     p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.name}.tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, p)

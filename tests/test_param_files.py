@@ -198,3 +198,13 @@ def test_the_gazebo_sensor_profile_sets_only_the_estimator_noise():
     p.load(ROOT / "params" / "gazebo_sensors.params", compid=1)
     changed = {k for k, v in p.as_dict().items() if v != default_params()[k]}
     assert changed == {"EKF2_GPS_P_NOISE", "EKF2_GPS_V_NOISE", "EKF2_BARO_NOISE"}
+
+
+def test_an_output_file_in_directories_still_to_be_made_is_written(tmp_path):
+    """check_paths accepts an output file whose directories do not exist yet (make_parents):
+    writing it makes them (a tool's --json after its whole run must not fail on that)."""
+    from flightctl.cli_args import check_output_file, write_text_atomically
+    target = tmp_path / "new" / "deeper" / "out.json"
+    check_output_file("--json", target, make_parents=True)
+    write_text_atomically(target, "{}")
+    assert target.read_text() == "{}" and [p.name for p in target.parent.iterdir()] == ["out.json"]
