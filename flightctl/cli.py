@@ -219,7 +219,7 @@ def prepare_flight(args):
     """Everything a flight needs that a user can get wrong, checked before anything starts:
     (params, mission, rate, signing key).  UsageError / ParamError / ValueError / OSError name
     the input."""
-    from flightctl.control.quad import translational_divider
+    from flightctl.control.rates import translational_divider
     from flightctl.missions import AtStart, Truncated
     from flightctl.modes import parameter_problems
     from flightctl.trajectory import Envelope, check_envelope, make_trajectory
@@ -271,8 +271,6 @@ def prepare_flight(args):
 
 def fly(args) -> int:
     from flightctl.link import LinkError, MavLink
-    from flightctl.loop import FlightLoop, LoopOptions
-    from flightctl.vehicle_io import MavlinkVehicle
 
     try:
         params, mission, rate, key = prepare_flight(args)
@@ -291,6 +289,9 @@ def fly(args) -> int:
         print("flightctl: flying on the simulator's ground truth (EST_SOURCE truth): for diagnosis only,"
               " no real vehicle has it", file=sys.stderr)
     sim = BundledSim(args, rate, source) if args.with_sim else None
+    # the controller's imports (numpy, scipy) after the simulator started: both start up at once
+    from flightctl.loop import FlightLoop, LoopOptions
+    from flightctl.vehicle_io import MavlinkVehicle
     link = gcs = log = loop = None
     signals = []
     summary = None

@@ -59,6 +59,9 @@ class LandState:
     landed: bool
 
 
+_IN_AIR = LandState(False, False, False)  # what update() returns while the thrust rules out contact
+
+
 class LandDetector:
     """See the module docstring; ``params`` are flightctl's (LNDMC_, LND_, VEH_MASS, the MOT_ curve)."""
 
@@ -99,6 +102,13 @@ class LandDetector:
     def update(self, t: float, armed: bool, measurement, thrust_n: float, reference_climb_mps: float) -> LandState:
         """One step at time ``t`` (s): the estimate (NWU velocity, FLU rates), the total thrust
         commanded (N) and the reference's vertical velocity (m/s, up)."""
+        if armed and thrust_n > self.low_thrust:
+            # no ground contact at this thrust: every stage falls at once (the common case in flight)
+            if self.state is not _IN_AIR:
+                for h in self._hysteresis:
+                    h.state, h._since = False, None
+                self.state = _IN_AIR
+            return _IN_AIR
         landed_now = self._landed.state
         if not armed:
             contact = maybe = True

@@ -378,8 +378,6 @@ class FlightLoop:
             self._landed_since = None
         if landed != was_landed:
             self.state_source.set_landed(landed)  # the estimator's zero-velocity updates (EKF2's in_air)
-        if self.truth_score.truth_samples:
-            self.truth_score.step(time_usec, measurement, reference, flown_mode in SCORED, self.state_source)
         self._last_reference = reference
         self._in_step = True
         modes.on_step(t + dt >= self._takeoff_end, t + dt > trajectory.duration - 1e-9, self._mission_ends_on_ground,
@@ -406,6 +404,9 @@ class FlightLoop:
         else:
             sent_ns = received_ns
             self.stats.steps += 1
+        # what only scores the step comes after its command left (the latency is the command's)
+        if self.truth_score.truth_samples:
+            self.truth_score.step(time_usec, measurement, reference, flown_mode in SCORED, self.state_source)
         p, r = measurement.position, reference.position
         if flown_mode in SCORED:  # the planned flight: what the summary's figures score
             ex, ey, ez = p[0] - r[0], p[1] - r[1], p[2] - r[2]

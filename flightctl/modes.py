@@ -44,7 +44,7 @@ from enum import Enum
 from typing import Callable
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.control.quad import translational_divider
+from flightctl.control.rates import translational_divider
 
 EULER_LIMIT = 1.2             # explicit Euler of the controller states needs k1 dt <= about 1.2
 MIN_THRUST_TO_WEIGHT = 1.2    # below this the rotors cannot hover with a margin to control

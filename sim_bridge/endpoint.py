@@ -5,10 +5,11 @@ messages (:class:`~sim_bridge.sim_messages.SampleComposer`), applies HIL_ACTUATO
 scores the flight against the truth.  Every frame and unit conversion goes through
 :mod:`flightctl.frames`.  The physics stays in :class:`~sim_bridge.simulation.Simulation`.
 
-One sample, sent in this order (HIL_SENSOR closes it, as PX4's lockstep uses it as the tick):
-``HEARTBEAT`` (when due, 1 Hz), ``HIL_STATE_QUATERNION`` (plant truth), ``ODOMETRY`` (the
-estimator-output model: the state the in-process runner's controller sees; off with the raw
-sensors), ``HIL_GPS`` (when a fix is due), ``HIL_SENSOR``.  time_usec is the sample's simulated
+One sample, two datagrams: the sensors, in this order (HIL_SENSOR closes them, as PX4's lockstep
+uses it as the tick), ``HEARTBEAT`` (when due, 1 Hz), ``ODOMETRY`` (the estimator-output model:
+the state the in-process runner's controller sees; off with the raw sensors), ``HIL_GPS`` (when a
+fix is due), ``HIL_SENSOR``; then ``HIL_STATE_QUATERNION`` (plant truth), built once the sensors
+have left, so the autopilot works on them meanwhile.  time_usec is the sample's simulated
 time: sample k is at k periods, and the first sample sent is k = 1 (time_usec never 0: PX4's
 lockstep reads 0 as unset).
 
@@ -113,6 +114,7 @@ class VehicleEndpoint:
         self.k = 0                        # index of the sample the vehicle is at
         self.composer: SampleComposer | None = None
         self._sample_msgs: list = []
+        self._sample_truth = None  # None or a callable: the sample's HIL_STATE_QUATERNION (SampleComposer.compose)
         self._next_heartbeat_us = self._next_progress_us = 0
         self._last_send_wall = self._last_command_wall = self._last_heartbeat_wall = 0.0
         self._stop: Optional[str] = None
@@ -514,7 +516,7 @@ class VehicleEndpoint:
 
     def _build_sample(self) -> None:
         t_us = self.sample_us(self.k)
-        self._sample_msgs = self.composer.messages(t_us)
+        self._sample_msgs, self._sample_truth = self.composer.compose(t_us)
         if self.config.lockstep and t_us >= self._next_heartbeat_us:  # lockstep: simulated 1 Hz
             self._next_heartbeat_us += HEARTBEAT_PERIOD_US
             self._sample_msgs.insert(0, heartbeat_msg(self.link.mav))
@@ -529,8 +531,10 @@ class VehicleEndpoint:
         # stamped before the send: the peer may answer before sendto() even returns
         self._sent_ns = time.monotonic_ns()
         self._sent_sample_us = self.sample_us(self.k)
-        self.link.send_batch(self._sample_msgs)  # one sample, one datagram
+        self.link.send_batch(self._sample_msgs)  # the sample's sensors, one datagram
         self._last_send_wall = time.monotonic()
+        if self._sample_truth is not None:  # then its truth, built while the autopilot works on the sensors
+            self.link.send_batch(self._sample_truth())
 
     # ---- result ----------------------------------------------------------------------------
     def summary(self, end: str) -> dict:

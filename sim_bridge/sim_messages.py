@@ -121,25 +121,30 @@ def measured_ned(sim):
 
 
 def sample_messages(mav, time_us: int, sim, with_gps: bool, home: Home = PX4_SITL_HOME,
-                    gps_time_us: int | None = None) -> list:
+                    gps_time_us: int | None = None, with_truth: bool = True) -> list:
     """Every message of one state sample with the estimator-output sensors, in sending order (draws
-    the sensor noise once).  ``gps_time_us``: HIL_GPS's UTC time (default ``time_us``)."""
+    the sensor noise once): ODOMETRY, HIL_GPS (``with_gps``), HIL_SENSOR, then the ground truth
+    HIL_STATE_QUATERNION (``with_truth``).  ``gps_time_us``: HIL_GPS's UTC time (default ``time_us``)."""
     position_ned, velocity_ned, q_ned, rates = measured_ned(sim)
     specific_force = sim.plant.specific_force_body(sim.wind_now)
-    msgs = [hil_state_quaternion_msg(mav, time_us, sim.plant, sim.wind_now, specific_force, home),
-            odometry_msg(mav, time_us, position_ned, velocity_ned, q_ned, rates_flu_to_frd(rates))]
+    msgs = [odometry_msg(mav, time_us, position_ned, velocity_ned, q_ned, rates_flu_to_frd(rates))]
     if with_gps:
         eph = max(1, int(round(100.0 * float(sim.params.get("SIM_EP_POS_SD", 0.01)))))
         msgs.append(hil_gps_msg(mav, time_us if gps_time_us is None else gps_time_us, position_ned, velocity_ned,
                                 home, eph, eph))
     msgs.append(hil_sensor_msg(mav, time_us, specific_force, rates, q_ned, position_ned, home))
+    if with_truth:
+        msgs.append(hil_state_quaternion_msg(mav, time_us, sim.plant, sim.wind_now, specific_force, home))
     return msgs
 
 
 class SampleComposer:
-    """One sample's messages at a time, in sending order: HIL_STATE_QUATERNION (ground truth, at
-    its interval: every sample unless a SET_MESSAGE_INTERVAL asked otherwise), ODOMETRY (the
-    estimator-output model, when SIM_ODOM_EN), HIL_GPS (when a fix is due), HIL_SENSOR last.
+    """One sample's messages at a time, in sending order: the sensors first, ODOMETRY (the
+    estimator-output model, when SIM_ODOM_EN), HIL_GPS (when a fix is due) and HIL_SENSOR, then
+    the ground truth HIL_STATE_QUATERNION (at its interval: every sample unless a
+    SET_MESSAGE_INTERVAL asked otherwise), as Gazebo's plugins send them (the truth after the IMU).
+    :meth:`compose` keeps the two apart, so the endpoint sends the sensors, which the autopilot
+    acts on, before it builds and sends the truth, which only scores (docs/mavlink.md).
 
     With SIM_RAW_EN 0 the sensors are the estimator-output model's (:func:`sample_messages`'s
     contents, GPS at SIM_GPS_RATE without delay); with SIM_RAW_EN 1 they are
@@ -177,17 +182,22 @@ class SampleComposer:
         return True
 
     def messages(self, t_us: int) -> list:
+        """The sample's messages in sending order: :meth:`compose`'s sensors, then its truth."""
+        sensors, truth = self.compose(t_us)
+        return sensors + truth() if truth is not None else sensors
+
+    def compose(self, t_us: int):
+        """(the sample's sensor messages, None or a callable building its truth messages): the
+        truth is built when it is called, so a caller sends the sensors before spending on it."""
         sim, mav, home = self.sim, self.mav, self.home
         hsq = self.hsq_interval_us
         with_hsq = hsq == 0.0 or (hsq > 0.0 and self._due(t_us, "_next_hsq_us", hsq))
         if self.raw is None:
             with_gps = self._due(t_us, "_next_gps_us", self.gps_period_us)
-            msgs = sample_messages(mav, t_us, sim, with_gps, home, self.utc_start_us + t_us)
+            msgs = sample_messages(mav, t_us, sim, with_gps, home, self.utc_start_us + t_us, with_truth=False)
             if not self.odometry:
-                msgs = [m for m in msgs if m.id != mavlink.MAVLINK_MSG_ID_ODOMETRY]
-            if not with_hsq:
                 msgs = msgs[1:]
-            return msgs
+            return msgs, (self._truth(t_us, sim.plant.specific_force_body(sim.wind_now)) if with_hsq else None)
         plant = sim.plant
         specific_force = plant.specific_force_body(sim.wind_now)
         contact_dv = plant.take_contact_dv()
@@ -199,8 +209,6 @@ class SampleComposer:
         position_ned = vec_nwu_to_ned(plant.position)
         velocity_ned = vec_nwu_to_ned(plant.velocity)
         msgs = []
-        if with_hsq:
-            msgs.append(hil_state_quaternion_msg(mav, t_us, plant, sim.wind_now, specific_force, home))
         if self.odometry:
             m_pos, m_vel, m_q, m_rates = measured_ned(sim)
             msgs.append(odometry_msg(mav, t_us, m_pos, m_vel, m_q, rates_flu_to_frd(m_rates)))
@@ -212,7 +220,13 @@ class SampleComposer:
         accel, gyro, mag, baro, fields_updated = raw.sample(
             t_us, vec_flu_to_frd(specific_force), rates_flu_to_frd(plant.rates), q_ned, home.alt_m - position_ned[2])
         msgs.append(hil_sensor_raw_msg(mav, t_us, accel, gyro, mag, baro, fields_updated))
-        return msgs
+        return msgs, (self._truth(t_us, specific_force) if with_hsq else None)
+
+    def _truth(self, t_us: int, specific_force):
+        """The HIL_STATE_QUATERNION of this sample, built on call from the state as it is now (the
+        caller calls it before the simulation steps on)."""
+        sim, mav, home = self.sim, self.mav, self.home
+        return lambda: [hil_state_quaternion_msg(mav, t_us, sim.plant, sim.wind_now, specific_force, home)]
 
 
 def decode_controls(msg) -> tuple[list[float], bool, bool]:

@@ -11,7 +11,8 @@ from flightctl.control.elm import ExtremeLearningMachine
 from flightctl.control.model import AttitudeAltitudeModel, NominalVehicle
 from flightctl.control.ndo import CompositeLearningNdo, NdoGains
 from flightctl.control.px4_pid import Px4CascadedPid
-from flightctl.control.quad import QuadController, ndo_gains_from_params, translational_divider
+from flightctl.control.quad import QuadController, ndo_gains_from_params
+from flightctl.control.rates import translational_divider
 from flightctl.control.types import (ControllerStatus, ControlOutput, LearningLoopStatus, Measurement,
                                     measurement_is_valid, measurement_problem)
 from flightctl.geometry import rotor_command

@@ -49,6 +49,14 @@ def stream(sim, n, commands=(0.0,) * 4, armed=False):
     return out
 
 
+def hil_sensor(sample):
+    """The sample's one HIL_SENSOR; the sensors come before the truth (HIL_STATE_QUATERNION last)."""
+    types = [m.get_type() for m in sample]
+    assert types.count("HIL_SENSOR") == 1 and types[-1] == "HIL_STATE_QUATERNION", types
+    assert types.index("HIL_SENSOR") < types.index("HIL_STATE_QUATERNION")
+    return sample[types.index("HIL_SENSOR")]
+
+
 class Validator:
     """PX4's DataValidator equality check: one counter over the axes, |delta| < 1e-6 counts."""
 
@@ -66,8 +74,7 @@ class Validator:
 @pytest.mark.parametrize("preset", ["raw", "raw-light"])
 def test_no_two_hil_sensor_alike_and_nothing_goes_stale_at_rest(preset):
     samples = stream(iris_sim(preset), 751)
-    sensors = [m[-1] for m in samples]
-    assert all(s.get_type() == "HIL_SENSOR" for s in sensors)
+    sensors = [hil_sensor(m) for m in samples]
     tuples = {(s.xacc, s.yacc, s.zacc, s.xgyro, s.ygyro, s.zgyro, s.xmag, s.ymag, s.zmag, s.abs_pressure)
               for s in sensors}
     assert len(tuples) == len(sensors)  # no two alike
@@ -91,7 +98,7 @@ def test_no_two_hil_sensor_alike_and_nothing_goes_stale_at_rest(preset):
 
 
 def test_fields_updated_names_exactly_the_groups_updated_at_their_rates():
-    sensors = [m[-1] for m in stream(iris_sim("raw"), 250)]  # one second
+    sensors = [hil_sensor(m) for m in stream(iris_sim("raw"), 250)]  # one second
     counts = {name: sum(1 for s in sensors if s.fields_updated & bits == bits)
               for name, bits in (("imu", FIELDS_ACCEL | FIELDS_GYRO), ("mag", FIELDS_MAG), ("baro", FIELDS_BARO))}
     assert counts == {"imu": 250, "mag": 100, "baro": 50}

@@ -161,8 +161,9 @@ def without_spin(tmp: Path) -> tuple[Path, Path]:
 
 
 def bench_echo_floor(count: int = 3000, spin: bool = False) -> dict:
-    """Round trip of one sample datagram (the simulator's HIL_SENSOR, HIL_STATE_QUATERNION and
-    ODOMETRY) -> one answer datagram (POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS), against
+    """Round trip of one sample as sim_bridge sends it (the sensors' datagram, ODOMETRY and
+    HIL_SENSOR, then the truth's, HIL_STATE_QUATERNION) -> one answer datagram
+    (POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS), against
     a peer that only parses and answers (no physics, no controller).  ``spin``: both ends
     busy-poll, as flightctl and sim_bridge do with LOOP_SPIN_US and SIM_SPIN_US."""
     from pymavlink.dialects.v20 import common as mavlink
@@ -186,9 +187,10 @@ def bench_echo_floor(count: int = 3000, spin: bool = False) -> dict:
             state = mav.hil_state_quaternion_encode(t_usec, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
             odom = mav.odometry_encode(t_usec, 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
                                        [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20, 0, 0, 0)
-            datagram = b"".join(m.pack(mav) for m in (state, odom, sensor))
+            sensors = odom.pack(mav) + sensor.pack(mav)
             t0 = time.perf_counter_ns()
-            sock.sendto(datagram, ("127.0.0.1", port))
+            sock.sendto(sensors, ("127.0.0.1", port))
+            sock.sendto(state.pack(mav), ("127.0.0.1", port))
             got = 0
             give_up = time.monotonic() + 2.0
             while got < 2 and time.monotonic() < give_up:

@@ -26,6 +26,7 @@ from .guidance import Guidance, GuidanceGains, attitude_reference
 from .model import AttitudeAltitudeModel, RotorLagLead, hold_output, nominal_vehicle_from_params
 from .ndo import CompositeLearningNdo, NdoGains
 from .translational import CommandFilter, TranslationalModel, vertical_specific_force
+from .rates import translational_divider
 from .types import (DEFAULT_Q_TOL, AttitudeReference, ControlOutput, ControllerStatus,
                     LearningLoopStatus, Measurement, Reference, measurement_is_valid)
 
@@ -63,18 +64,6 @@ def trn_gains_from_params(params) -> NdoGains:
 
 
 REBOOT_PARAMS = ("NN_HIDDEN", "NN_SEED", "TRN_HIDDEN", "TRN_SEED", "LOOP_RATE_HZ")  # fixed once built
-
-
-def translational_divider(loop_rate_hz: float, trn_rate_hz: float) -> int:
-    """Control steps per step of the translational NN + DO: LOOP_RATE_HZ / TRN_RATE_HZ, which must
-    be a whole number >= 1 (ValueError otherwise: the loop would run at another rate than asked)."""
-    ratio = float(loop_rate_hz) / float(trn_rate_hz)
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-9 * ratio:
-        raise ValueError(f"TRN_RATE_HZ {float(trn_rate_hz):g} does not divide the control rate "
-                         f"{float(loop_rate_hz):g} Hz (LOOP_RATE_HZ): the translational loop runs on a "
-                         f"whole divider of it")
-    return n
 
 
 class QuadController:

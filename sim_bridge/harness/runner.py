@@ -22,7 +22,8 @@ import numpy as np
 from flightctl.control.model import AttitudeAltitudeModel, nominal_vehicle_from_params
 from flightctl import frames
 from flightctl.control.px4_pid import Px4CascadedPid
-from flightctl.control.quad import QuadController, translational_divider
+from flightctl.control.quad import QuadController
+from flightctl.control.rates import translational_divider
 from flightctl.loop import FlightLoop, LoopOptions
 from flightctl.missions import TAKEOFF_TIME_S
 from flightctl.modes import SCORED
