@@ -115,8 +115,9 @@ class MavlinkVehicle:
 
     # --- out ------------------------------------------------------------------------------------
     def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
-        """The reference first, so a lockstep simulator scores the step against it (only a step of
-        the planned flight, ``scored``: the others say z ignored), then the command."""
+        """The command, then the reference in a datagram of its own (a simulator scores the step
+        against it by its time_boot_ms; only a step of the planned flight, ``scored``: the others
+        say z ignored): the packing of the target is off the critical path."""
         position, velocity, acceleration = messages.target_fields(reference)
         mask = messages.TARGET_TYPE_MASK_PVA if scored else messages.TARGET_TYPE_MASK_UNSCORED
         target = self.link.mav.position_target_local_ned_encode(
@@ -130,9 +131,11 @@ class MavlinkVehicle:
         mode = (messages.MAV_MODE_FLAG_SAFETY_ARMED | messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                 if armed else messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         flags = messages.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.lockstep else 0
-        batch = ((target,) if target is not None else ()) + (mav.hil_actuator_controls_encode(time_usec, controls, mode, flags),)
-        self.link.send_batch(batch)  # one datagram
+        batch = (mav.hil_actuator_controls_encode(time_usec, controls, mode, flags),)
+        self.link.send_batch(batch)  # the command first: the simulator steps on it
         self._last_answer = (time_usec, time.monotonic(), batch)
+        if target is not None:  # then the target, which only scores (docs/mavlink.md)
+            self.link.send(target)
 
     def heartbeat(self, mode, armed: bool) -> None:
         """Our HEARTBEAT (flightctl.messages.heartbeat_fields: PX4's mode encoding, CRITICAL in failsafe)."""

@@ -33,10 +33,11 @@ Identity: any autopilot system id is accepted (PX4 instance n is system 1 + n); 
 onto the system of the first valid message.  COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL for
 HIL_STATE_QUATERNION (PX4 asks for 5000 us on connect) is applied and acknowledged.
 
-Scoring: at every simulated sample that has a target, the error is the true position at the sample
-minus the latest POSITION_TARGET_LOCAL_NED received (a controller sends the target before the
-command of the same sample; the whole received batch is read before the command is applied); a
-target with its position ignored (flightctl's while landing) scores nothing until the next one.
+Scoring: each POSITION_TARGET_LOCAL_NED is scored once, against the true position at the sample
+it answers (its ``time_boot_ms``, the sample's time_usec // 1000): the sample not simulated yet
+when the target comes before its command, one of the last few simulated when it comes after (as
+flightctl sends it: the command first, so the target is off the critical path); a target with its
+position ignored (flightctl's while landing) is not scored.
 The targets are in the autopilot's local frame: about the origin of its GPS_GLOBAL_ORIGIN once
 one arrived (PX4 and flightctl on its estimator send it: their origin is their first good GPS
 fix), about the home until then.
@@ -71,6 +72,7 @@ PROGRESS_PERIOD_US = 5_000_000
 
 _ID_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _ID_TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
+_SCORE_WINDOW = 16  # simulated samples whose true position waits for a late target
 _ID_COMMAND_LONG = mavlink.MAVLINK_MSG_ID_COMMAND_LONG
 _ID_HSQ = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 _ID_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
@@ -139,7 +141,8 @@ class VehicleEndpoint:
         self.message_intervals = 0
         self._hsq_interval_us = None
         # scoring
-        self._target_nwu = None
+        self._positions: dict = {}  # sample time_usec // 1000 -> true position, the last few simulated
+        self._scored_ms = None      # the sample whose target was scored before it was simulated
         self.origin_nwu = None  # the controller's local origin (GPS_GLOBAL_ORIGIN) about the home, once sent
         self.targets = self._scored = self.saturated = 0
         self._sum_sq_position = 0.0
@@ -423,10 +426,10 @@ class VehicleEndpoint:
                 self._on_command(msg)
             elif msg_id == _ID_TARGET:
                 if msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED:
-                    # a target whose position is ignored (a landing's push into the ground) is not scored
-                    self._target_nwu = (None if msg.type_mask & _POSITION_IGNORED
-                                        else vec_ned_to_nwu((msg.x, msg.y, msg.z)))
                     self.targets += 1
+                    # a target whose position is ignored (a landing's push into the ground) is not scored
+                    if not msg.type_mask & _POSITION_IGNORED:
+                        self._score_target(msg.time_boot_ms, vec_ned_to_nwu((msg.x, msg.y, msg.z)))
             elif msg_id == _ID_ORIGIN:  # the frame of the targets: the autopilot's EKF origin
                 self.origin_nwu = vec_ned_to_nwu(global_int_to_ned(msg.latitude, msg.longitude, msg.altitude,
                                                                    self.config.home))
@@ -492,18 +495,34 @@ class VehicleEndpoint:
         return commands, invalid, saturated, is_armed(msg)
 
     # ---- stepping and output -----------------------------------------------------------------
+    def _score_target(self, t_ms: int, target_nwu) -> None:
+        """The module docstring's scoring: ``target_nwu`` against the true position of the sample
+        whose time_usec // 1000 is ``t_ms`` (not scored when that sample is unknown or scored)."""
+        if t_ms == self.sample_us(self.k) // 1000 and self._scored_ms != t_ms:
+            position = self.sim.plant.position  # before its command: the sample as it was sent
+            self._scored_ms = t_ms
+        else:
+            position = self._positions.pop(t_ms, None)
+            if position is None:
+                return
+        o = self.origin_nwu
+        if o is not None:
+            target_nwu = (target_nwu[0] + o[0], target_nwu[1] + o[1], target_nwu[2] + o[2])
+        error = math.dist(position, target_nwu)
+        self._sum_sq_position += error * error
+        self._scored += 1
+
     def _advance(self, command) -> None:
-        """Score sample k, simulate it with the command, then send sample k + 1."""
+        """Simulate sample k with the command (its true position kept for its target), then send
+        sample k + 1."""
         rotor_commands, _, saturated, armed = command
         plant = self.sim.plant
-        target = self._target_nwu
-        if target is not None:
-            o = self.origin_nwu
-            if o is not None:
-                target = (target[0] + o[0], target[1] + o[1], target[2] + o[2])
-            error = math.dist(plant.position, target)
-            self._sum_sq_position += error * error
-            self._scored += 1
+        t_ms = self.sample_us(self.k) // 1000
+        if self._scored_ms != t_ms:  # its target is still to come
+            positions = self._positions
+            positions[t_ms] = plant.position
+            if len(positions) > _SCORE_WINDOW:
+                del positions[next(iter(positions))]
         if self.truth_rows is not None:
             self._record_truth(rotor_commands, armed)
         self.saturated += saturated
