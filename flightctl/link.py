@@ -321,14 +321,16 @@ class MavLink:
 
     # ---- receiving -------------------------------------------------------------------------
 
-    def poll(self, timeout: float = 0.0, spin: float = 0.0) -> list[Received]:
+    def poll(self, timeout: float = 0.0, spin: float = 0.0, max_reads: int = _MAX_READS_PER_POLL) -> list[Received]:
         """Every valid message available now, each with ``time.monotonic_ns()`` at its receipt.
 
         Waits up to ``timeout`` s for the first data if nothing is ready, then drains without
         blocking.  ``spin`` s of that wait (its start) are a busy poll instead of a sleep in
         select(): the process stays on its CPU, so a message expected in that window is read
         without the wake-up of a sleeping process (on this 2-core VM about 150-250 us, taken
-        again by everything cold after it).  Malformed or unwanted input is counted in
+        again by everything cold after it).  ``max_reads`` bounds the datagrams (UDP) or reads
+        (TCP) of one call: a lockstep autopilot reads one at a time, so it acts on a sample's
+        sensors before it parses the truth queued behind them.  Malformed or unwanted input is counted in
         :attr:`dropped`, never raised.  A TCP server takes its connection here if it has not
         yet.  Raises LinkClosedError only when the link is closed or a TCP peer went away
         (after returning what came before)."""
@@ -342,11 +344,12 @@ class MavLink:
                 return out
             timeout = 0.0
         drain = self._drain_udp if self._kind == _UDP else self._drain_tcp
+        reads = max(1, min(int(max_reads), _MAX_READS_PER_POLL))
         if spin > 0.0 and not out and timeout > 0.0:
             spin = min(spin, timeout)
             end = time.monotonic() + spin
             while True:
-                drain(out)
+                drain(out, reads)
                 if out or time.monotonic() >= end:
                     break
             if out:
@@ -354,13 +357,13 @@ class MavLink:
             timeout -= spin
         if timeout > 0.0 and not out:
             select.select([self._sock], [], [], timeout)
-        drain(out)
+        drain(out, reads)
         return out
 
-    def _drain_udp(self, out: list[Received]) -> None:
+    def _drain_udp(self, out: list[Received], reads: int = _MAX_READS_PER_POLL) -> None:
         sock = self._sock
         dropped = self.dropped
-        for _ in range(_MAX_READS_PER_POLL):
+        for _ in range(reads):
             try:
                 data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -381,9 +384,9 @@ class MavLink:
             if self._peer is None and len(out) > n_before:
                 self._peer = addr  # lock onto the first peer that sent a valid message
 
-    def _drain_tcp(self, out: list[Received]) -> None:
+    def _drain_tcp(self, out: list[Received], reads: int = _MAX_READS_PER_POLL) -> None:
         sock = self._sock
-        for _ in range(_MAX_READS_PER_POLL):
+        for _ in range(reads):
             readable, _, _ = select.select([sock], [], [], 0.0)
             if not readable:
                 return

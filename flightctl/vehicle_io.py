@@ -71,7 +71,9 @@ class MavlinkVehicle:
         """Poll the link; the items newer than the last one answered (step items) and every truth
         item, in arrival order, each with its receipt stamp (monotonic ns).  What cannot be read is
         counted by reason in ``unusable`` (the loop's guard counts what it rejects)."""
-        received = self.link.poll(timeout, spin)
+        # lockstep: one datagram at a time, so a sample's sensors are acted on before the truth
+        # queued behind them is parsed (sim_bridge sends the two apart, docs/mavlink.md)
+        received = self.link.poll(timeout, spin, 1) if self.lockstep else self.link.poll(timeout, spin)
         if not received:
             return ()
         if not self._asked_truth:

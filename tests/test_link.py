@@ -384,3 +384,19 @@ def test_a_busy_poll_with_nothing_to_read_ends_with_its_timeout():
         assert client.poll(timeout=0.03, spin=1.0) == []  # the window never outlasts the timeout
         capped = time.monotonic() - start
     assert 0.045 <= took < 0.5 and 0.025 <= capped < 0.5
+
+
+def test_max_reads_takes_one_datagram_at_a_time_in_arrival_order():
+    """A lockstep autopilot reads a sample's sensors before the truth queued behind them
+    (flightctl.vehicle_io: max_reads 1): each poll takes one datagram, whole, in arrival order."""
+    with udp_pair() as (server, client):
+        client.send(heartbeat(client))
+        wait_messages(server, 1)
+        server.send_batch([heartbeat(server), heartbeat(server)])  # one datagram, two messages
+        server.send(client.mav.hil_actuator_controls_encode(7, [0.5] * 4 + [0.0] * 12, 129, 1))
+        time.sleep(0.1)  # both datagrams are queued: still only one per poll
+        first = client.poll(WAIT_S, 0.0, 1)
+        assert [m.get_type() for m, _ in first] == ["HEARTBEAT", "HEARTBEAT"]
+        second = client.poll(0.05, 0.0, 1)
+        assert [m.get_type() for m, _ in second] == ["HIL_ACTUATOR_CONTROLS"]
+        assert client.poll(0.0, 0.0, 1) == []
