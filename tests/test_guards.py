@@ -51,7 +51,7 @@ class FakeVehicle:
         msgs = sample_messages(self.mav, self.k * PERIOD_US, self.sim, with_gps=False)
         return self.corrupt(self.k, msgs) if self.corrupt else msgs
 
-    def poll(self, timeout=0.0, spin=0.0):
+    def poll(self, timeout=0.0, spin=0.0, max_reads=None):  # a sample per poll (one datagram)
         if self.closed and not self._out:
             raise LinkClosedError(f"the fake vehicle's {self.n_samples} samples are flown")
         out, self._out = self._out, []
@@ -385,7 +385,7 @@ def test_a_resent_lockstep_sample_is_answered_again_not_recomputed():
                 return True  # lost on the way
             return super().send_batch(msgs)
 
-        def poll(self, timeout=0.0, spin=0.0):
+        def poll(self, timeout=0.0, spin=0.0, max_reads=None):
             if self.k == 30 and hasattr(self, "lost") and not self._out and not hasattr(self, "resent"):
                 self.resent = True
                 time.sleep(0.03)  # well after the answer: a re-send
