@@ -119,25 +119,23 @@ class MavlinkVehicle:
     def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
         """The command, then the reference in a datagram of its own (a simulator scores the step
         against it by its time_boot_ms; only a step of the planned flight, ``scored``: the others
-        say z ignored): the packing of the target is off the critical path."""
+        say z ignored): building and packing the target is off the critical path."""
+        self.send_command(time_usec, commands, armed)
         position, velocity, acceleration = messages.target_fields(reference)
         mask = messages.TARGET_TYPE_MASK_PVA if scored else messages.TARGET_TYPE_MASK_UNSCORED
-        target = self.link.mav.position_target_local_ned_encode(
+        self.link.send(self.link.mav.position_target_local_ned_encode(
             time_usec // 1000, messages.MAV_FRAME_LOCAL_NED, mask,
-            *position, *velocity, *acceleration, 0.0, 0.0)
-        self.send_command(time_usec, commands, armed, target)
+            *position, *velocity, *acceleration, 0.0, 0.0))
 
-    def send_command(self, time_usec: int, commands, armed: bool, target=None) -> None:
+    def send_command(self, time_usec: int, commands, armed: bool) -> None:
         mav = self.link.mav
         controls = [float(u) for u in commands] + [0.0] * 12
         mode = (messages.MAV_MODE_FLAG_SAFETY_ARMED | messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                 if armed else messages.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         flags = messages.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.lockstep else 0
         batch = (mav.hil_actuator_controls_encode(time_usec, controls, mode, flags),)
-        self.link.send_batch(batch)  # the command first: the simulator steps on it
+        self.link.send_batch(batch)  # the simulator steps on it
         self._last_answer = (time_usec, time.monotonic(), batch)
-        if target is not None:  # then the target, which only scores (docs/mavlink.md)
-            self.link.send(target)
 
     def heartbeat(self, mode, armed: bool) -> None:
         """Our HEARTBEAT (flightctl.messages.heartbeat_fields: PX4's mode encoding, CRITICAL in failsafe)."""
