@@ -101,9 +101,12 @@ class FakeController:
             self.heartbeat()
             self.pump(0.1)
 
-    def pump(self, timeout=0.05, answer=None, target=None, before_answer=None) -> None:
+    def pump(self, timeout=0.05, answer=None, target=None, before_answer=None, target_after=False,
+             after_answer=None) -> None:
         """Read what arrived; answer the newest sample not yet answered (also one read by an
-        earlier pump) if ``answer(sensor_msg) -> (controls, mode)`` is given."""
+        earlier pump) if ``answer(sensor_msg) -> (controls, mode)`` is given; the target before
+        the command, or after it (``target_after``, as flightctl sends it); ``after_answer(t_us,
+        latest)`` runs once the answer is out."""
         for msg, _ in self.link.poll(timeout):
             self.msgs.append(msg)
             self.latest[msg.get_type()] = msg
@@ -113,14 +116,21 @@ class FakeController:
         t_us = sensor.time_usec
         if before_answer is not None:
             before_answer(len(self.answered))
-        if target is not None:
-            x, y, z = target(self.latest)
-            self.link.mav.position_target_local_ned_send(t_us // 1000, mavlink.MAV_FRAME_LOCAL_NED,
-                                                         0, x, y, z, 0, 0, 0, 0, 0, 0, 0, 0)
+        if target is not None and not target_after:
+            self.send_target(t_us // 1000, target(self.latest))
         controls, mode = answer(sensor)
         self.link.mav.hil_actuator_controls_send(t_us, list(controls) + [0.0] * (16 - len(controls)),
                                                  mode, 1)
         self.answered.append(t_us)
+        if target is not None and target_after:
+            self.send_target(t_us // 1000, target(self.latest))
+        if after_answer is not None:
+            after_answer(t_us, self.latest)
+
+    def send_target(self, time_boot_ms, position_ned):
+        x, y, z = position_ned
+        self.link.mav.position_target_local_ned_send(time_boot_ms, mavlink.MAV_FRAME_LOCAL_NED,
+                                                     0, x, y, z, 0, 0, 0, 0, 0, 0, 0, 0)
 
     def fly(self, sim: SimProcess, answer, timeout=WAIT_S, **kw):
         """Answer until the sim exits, then read what is left (over TCP the sim's close ends it)."""
@@ -288,6 +298,37 @@ def test_lockstep_one_sample_per_command_and_truth_scoring(tmp_path):
                 "missed_deadlines", "commands", "dropped_packets"):
         assert key in s
     assert "position RMSE" in out and "dropped packets" in out
+
+
+def test_each_target_is_scored_once_against_the_sample_it_names_in_either_order(tmp_path):
+    """flightctl sends the command first and the target after it: each target is scored against
+    the true position of the sample of its time_boot_ms, once; a repeated target and one that
+    names no sample score nothing.  The vehicle falls (a quarter of hover thrust), so a target
+    scored against another sample's position would show (against the latest one: 0.9 mm RMSE).
+    The target-first order is test_lockstep_one_sample_per_command_and_truth_scoring's."""
+    n = 100
+    port = free_port()
+    falling = lambda _msg: ([0.5 * HOVER] * 4, 129)  # noqa: E731
+    odo_position = lambda latest: (latest["ODOMETRY"].x, latest["ODOMETRY"].y, latest["ODOMETRY"].z)  # noqa: E731
+
+    def repeat_and_stray(t_us, latest):
+        ctl.send_target(t_us // 1000, odo_position(latest))                 # again: not scored twice
+        x, y, z = odo_position(latest)
+        ctl.send_target(t_us // 1000 + 1, (x + 100.0, y, z))                # names no sample: not scored
+
+    with sim_bridge(tmp_path, "--udp", str(port), "--lockstep", "--duration", str(n / RATE_HZ)) as sim:
+        ctl = udp_controller(port)
+        ctl.connect()
+        ctl.fly(sim, falling, target=odo_position, target_after=True, after_answer=repeat_and_stray)
+        assert sim.wait() == 0
+        s = sim.summary()
+        ctl.link.close()
+    odometry = ctl.of_type("ODOMETRY")
+    assert odometry[-1].z - odometry[0].z > 0.3  # it fell 30 cm or more (NED: z down)
+    # the answer to the last simulated sample races the end of the run: its targets may not be read
+    assert 3 * (n - 1) <= s["targets_received"] <= 3 * (n + 1)
+    assert n - 1 <= s["scored_steps"] <= n + 1  # once each, not twice, the stray not at all
+    assert s["rmse_position"] < 1e-5  # each against its own sample
 
 
 def test_ground_start_disarmed_or_zero_stays_on_the_ground(tmp_path):
