@@ -196,7 +196,7 @@ class SampleComposer:
             with_gps = self._due(t_us, "_next_gps_us", self.gps_period_us)
             msgs = sample_messages(mav, t_us, sim, with_gps, home, self.utc_start_us + t_us, with_truth=False)
             if not self.odometry:
-                msgs = msgs[1:]
+                msgs = [m for m in msgs if m.id != mavlink.MAVLINK_MSG_ID_ODOMETRY]
             return msgs, (self._truth(t_us, sim.plant.specific_force_body(sim.wind_now)) if with_hsq else None)
         plant = sim.plant
         specific_force = plant.specific_force_body(sim.wind_now)
