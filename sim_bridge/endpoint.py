@@ -37,7 +37,9 @@ Scoring: each POSITION_TARGET_LOCAL_NED is scored once, against the true positio
 it answers (its ``time_boot_ms``, the sample's time_usec // 1000): the sample not simulated yet
 when the target comes before its command, one of the last few simulated when it comes after (as
 flightctl sends it: the command first, so the target is off the critical path); a target with its
-position ignored (flightctl's while landing) is not scored.
+position ignored (flightctl's while landing) is not scored.  time_boot_ms counts milliseconds:
+above a 1 kHz sample rate two samples share one, and a target may be scored against its
+neighbour (0.5 ms of motion at 2 kHz).
 The targets are in the autopilot's local frame: about the origin of its GPS_GLOBAL_ORIGIN once
 one arrived (PX4 and flightctl on its estimator send it: their origin is their first good GPS
 fix), about the home until then.
