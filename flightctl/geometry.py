@@ -138,6 +138,13 @@ class MotorCurve:
         omega = self.omega_slope * command + self.omega_offset
         return self.thrust_coeff * omega * omega
 
+    def total_thrust(self, commands) -> float:
+        """The summed thrust (N) of the rotors' commands (the land detector's, every step)."""
+        if self.kind == "quadratic":
+            return self.thrust_max * sum(u * u for u in commands)
+        thrust = self.thrust
+        return sum(thrust(u) for u in commands)
+
 
 def motor_curve_from_params(params) -> MotorCurve:
     """flightctl's motor curve from its MOT_ parameters (MOT_CURVE, MOT_T_MAX, MOT_W_SLOPE,

@@ -92,12 +92,7 @@ class LandDetector:
 
     def total_thrust(self, rotor_commands) -> float:
         """N: the rotors' commanded thrust (the motor curve of flightctl.geometry)."""
-        motor = self.motor
-        if motor.kind == "quadratic" and len(rotor_commands) == 4:  # every step: unrolled T_max u^2
-            u0, u1, u2, u3 = rotor_commands
-            return motor.thrust_max * (u0 * u0 + u1 * u1 + u2 * u2 + u3 * u3)
-        thrust = motor.thrust
-        return sum(thrust(u) for u in rotor_commands)
+        return self.motor.total_thrust(rotor_commands)
 
     def update(self, t: float, armed: bool, measurement, thrust_n: float, reference_climb_mps: float) -> LandState:
         """One step at time ``t`` (s): the estimate (NWU velocity, FLU rates), the total thrust
@@ -106,7 +101,7 @@ class LandDetector:
             # no ground contact at this thrust: every stage falls at once (the common case in flight)
             if self.state is not _IN_AIR:
                 for h in self._hysteresis:
-                    h.state, h._since = False, None
+                    h.update(False, t)
                 self.state = _IN_AIR
             return _IN_AIR
         landed_now = self._landed.state

@@ -453,3 +453,31 @@ def test_reboot_required_changes_while_disarmed_rebuild_the_controller_and_the_f
     assert any(text.startswith("controller rebuilt with the new parameters") for _, text in gcs.texts)
     assert [new for _, new, _ in loop.modes.history][:2] == [Mode.GROUND, Mode.TAKEOFF]
     assert summary["end"] == "link_closed" and summary["numeric_resets"] == 0
+
+
+def test_the_land_detector_restarts_its_timers_after_flying_thrust():
+    """A landing interrupted by flying thrust (the detector's in-flight fast path) starts its
+    hysteresis over: landed comes a full LNDMC_TRIG_TIME after the thrust drops again, not the
+    remainder of the first attempt."""
+    from flightctl.land_detector import LandDetector
+    params = default_params().as_dict()
+    land = LandDetector(params, landed=False)
+    hover_n = params["VEH_MASS"] * 9.80665
+    still = Measurement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    dt, t = 0.004, 0.0
+
+    def run(seconds, thrust_n):
+        nonlocal t
+        states = []
+        for _ in range(int(round(seconds / dt))):
+            states.append(land.update(t, True, still, thrust_n, -1.0))
+            t += dt
+        return states
+
+    idle = 0.05 * hover_n  # below LND_MIN_THR: contact, maybe, then landed
+    first = run(0.8, idle)  # contact and maybe landed, not yet landed (1.0 s)
+    assert first[-1].maybe_landed and not first[-1].landed
+    assert run(0.004, hover_n)[-1] == (type(first[-1]))(False, False, False)
+    again = run(1.2, idle)
+    landed_at = next(i for i, s in enumerate(again) if s.landed) * dt
+    assert landed_at == pytest.approx(params["LNDMC_TRIG_TIME"], abs=3 * dt)  # three stages, each a step late
