@@ -121,12 +121,14 @@ def measured_ned(sim):
 
 
 def sample_messages(mav, time_us: int, sim, with_gps: bool, home: Home = PX4_SITL_HOME,
-                    gps_time_us: int | None = None, with_truth: bool = True) -> list:
+                    gps_time_us: int | None = None, with_truth: bool = True, specific_force=None) -> list:
     """Every message of one state sample with the estimator-output sensors, in sending order (draws
     the sensor noise once): ODOMETRY, HIL_GPS (``with_gps``), HIL_SENSOR, then the ground truth
-    HIL_STATE_QUATERNION (``with_truth``).  ``gps_time_us``: HIL_GPS's UTC time (default ``time_us``)."""
+    HIL_STATE_QUATERNION (``with_truth``).  ``gps_time_us``: HIL_GPS's UTC time (default ``time_us``);
+    ``specific_force``: the plant's (FLU, m/s^2), computed here when not given."""
     position_ned, velocity_ned, q_ned, rates = measured_ned(sim)
-    specific_force = sim.plant.specific_force_body(sim.wind_now)
+    if specific_force is None:
+        specific_force = sim.plant.specific_force_body(sim.wind_now)
     msgs = [odometry_msg(mav, time_us, position_ned, velocity_ned, q_ned, rates_flu_to_frd(rates))]
     if with_gps:
         eph = max(1, int(round(100.0 * float(sim.params.get("SIM_EP_POS_SD", 0.01)))))
@@ -194,10 +196,12 @@ class SampleComposer:
         with_hsq = hsq == 0.0 or (hsq > 0.0 and self._due(t_us, "_next_hsq_us", hsq))
         if self.raw is None:
             with_gps = self._due(t_us, "_next_gps_us", self.gps_period_us)
-            msgs = sample_messages(mav, t_us, sim, with_gps, home, self.utc_start_us + t_us, with_truth=False)
+            specific_force = sim.plant.specific_force_body(sim.wind_now)
+            msgs = sample_messages(mav, t_us, sim, with_gps, home, self.utc_start_us + t_us, with_truth=False,
+                                   specific_force=specific_force)
             if not self.odometry:
                 msgs = [m for m in msgs if m.id != mavlink.MAVLINK_MSG_ID_ODOMETRY]
-            return msgs, (self._truth(t_us, sim.plant.specific_force_body(sim.wind_now)) if with_hsq else None)
+            return msgs, (self._truth(t_us, specific_force) if with_hsq else None)
         plant = sim.plant
         specific_force = plant.specific_force_body(sim.wind_now)
         contact_dv = plant.take_contact_dv()
