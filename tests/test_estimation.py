@@ -741,3 +741,49 @@ def test_a_slowly_wandering_gps_error_is_not_removable(tau, floor_p95):
         r = realistic(1, GpsSpec(pos_sd=0.5, pos_tau=tau))
         assert 0.8 * r["gps_horizontal"] <= r["horizontal_abs"] <= 1.2 * r["gps_horizontal"]
         assert r["horizontal_abs"] > 2.0 * floor_p95 * 0.8  # the white-GPS assumption costs about 2x
+
+
+@pytest.mark.unit
+def test_the_truth_score_pairs_a_step_and_its_truth_in_either_order():
+    """sim_bridge now sends the truth after the sensors (flightctl reads it after its command),
+    the in-process transport before them: the same steps and truths give the same figures,
+    each step paired once, a truth without its step never."""
+    from flightctl import frames
+    from flightctl.control.types import Measurement, Reference
+    from flightctl.sensor_input import TruthSample
+    from flightctl.state_source import TruthScore
+
+    class Source:  # an estimator's source: its origin is known
+        name, origin = "ekf", frames.PX4_SITL_HOME
+
+    home = frames.PX4_SITL_HOME
+    steps, truths = [], []
+    for k in range(1, 200):
+        t_us = 4000 * k
+        true_ned = (0.01 * k, -0.02 * k, -1.0 - 0.001 * k)
+        lat, lon, alt = frames.ned_to_geodetic(true_ned, home)
+        truths.append(TruthSample(t_us, lat, lon, alt, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+        est_nwu = frames.vec_ned_to_nwu((true_ned[0] + 0.03 * math.sin(k), true_ned[1], true_ned[2] + 0.05))
+        steps.append((t_us, Measurement(est_nwu, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                      Reference(frames.vec_ned_to_nwu(true_ned), (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3,
+                                0.0, 0.0, 0.0)))
+    summaries = []
+    for truth_first in (True, False):
+        score = TruthScore()
+        for (t_us, m, r), truth in zip(steps, truths):
+            if truth_first:
+                score.truth(truth, Source)
+                score.step(t_us, m, r, True, Source)
+            else:
+                score.step(t_us, m, r, True, Source)
+                score.truth(truth, Source)
+        stray = truths[0]
+        score.truth(TruthSample(10_000_000, stray.lat_deg, stray.lon_deg, stray.alt_m, (0.0,) * 3,
+                                (1.0, 0.0, 0.0, 0.0), (0.0,) * 3), Source)  # no step of its time: never paired
+        summaries.append(score.summary())
+        assert score.paired == len(steps)
+    assert summaries[0] == summaries[1]
+    e = summaries[0]["estimation_error"]
+    assert e["vertical_p95_m"] == pytest.approx(0.05, abs=0.002)
+    assert 0.02 < e["horizontal_p95_m"] < 0.031
+    assert summaries[0]["rmse_position"] == pytest.approx(0.0, abs=1e-6)  # the truth is on its reference
