@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from flightctl.rotations import Quat, Vec3, mat_t_vec, quat_to_matrix
+from flightctl.rotations import Quat, Vec3, rotate_inverse
 
 # --------------------------------------------------------------------------------------------
 # Barometer: the International Standard Atmosphere's troposphere (valid below 11 km).
@@ -58,4 +58,4 @@ EARTH_FIELD_NED_GAUSS = earth_field_ned_gauss(0.48, 63.6, 3.2)
 
 def mag_body_frd_gauss(q_body_to_ned: Quat, field_ned_gauss: Vec3 = EARTH_FIELD_NED_GAUSS) -> Vec3:
     """What a magnetometer reads in body FRD axes (gauss, HIL_SENSOR xmag..zmag): R^T B_ned."""
-    return mat_t_vec(quat_to_matrix(q_body_to_ned), field_ned_gauss)
+    return rotate_inverse(q_body_to_ned, field_ned_gauss)

@@ -36,7 +36,7 @@ import math
 from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.rotations import Quat, Vec3, mat_t_vec, mat_vec, quat_to_matrix
+from flightctl.rotations import Quat, Vec3, rotate, rotate_inverse
 
 # --------------------------------------------------------------------------------------------
 # Frames: NWU/FLU (paper) <-> NED/FRD (MAVLink).  Rotation by pi about x; self-inverse.
@@ -113,12 +113,12 @@ def rotor_frd_to_flu(px_m: float, py_m: float, km: float) -> tuple[tuple[float, 
 
 def body_frd_to_ned(q_body_to_ned: Quat, v_frd: Vec3) -> Vec3:
     """Rotate a body-FRD vector into NED, e.g. ODOMETRY's body-frame velocity (child frame FRD)."""
-    return mat_vec(quat_to_matrix(q_body_to_ned), v_frd)
+    return rotate(q_body_to_ned, v_frd)
 
 
 def ned_to_body_frd(q_body_to_ned: Quat, v_ned: Vec3) -> Vec3:
     """Rotate an NED vector into body FRD axes (R^T v), e.g. ODOMETRY's velocity when sending."""
-    return mat_t_vec(quat_to_matrix(q_body_to_ned), v_ned)
+    return rotate_inverse(q_body_to_ned, v_ned)
 
 
 # --------------------------------------------------------------------------------------------

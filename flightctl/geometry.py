@@ -131,6 +131,14 @@ class MotorCurve:
             return 1.0
         return u if u > 0.0 else 0.0
 
+    def commands(self, thrusts_n) -> list[float]:
+        """:meth:`command` of each rotor's thrust (the controller's, every step)."""
+        if self.kind != "quadratic":
+            return [self.command(t) for t in thrusts_n]
+        t_max, sqrt = self.thrust_max, math.sqrt
+        # rotor_command inline, the same arithmetic
+        return [(0.0 if not t > 0.0 else (1.0 if t >= t_max else sqrt(t / t_max))) for t in thrusts_n]
+
     def thrust(self, command: float) -> float:
         """The thrust (N) of a command u in [0, 1] (armed)."""
         if self.kind == "quadratic":
@@ -141,6 +149,9 @@ class MotorCurve:
     def total_thrust(self, commands) -> float:
         """The summed thrust (N) of the rotors' commands (the land detector's, every step)."""
         if self.kind == "quadratic":
+            if len(commands) == 4:  # the common case, unrolled (a generator costs a microsecond)
+                u0, u1, u2, u3 = commands
+                return self.thrust_max * (u0 * u0 + u1 * u1 + u2 * u2 + u3 * u3)
             return self.thrust_max * sum(u * u for u in commands)
         thrust = self.thrust
         return sum(thrust(u) for u in commands)

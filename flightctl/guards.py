@@ -2,8 +2,8 @@
 
 In: :class:`SampleGuard` rejects a state sample before it reaches the estimator when it is not
 finite, its attitude quaternion is not unit within FS_Q_TOL (accepted ones are normalised), a
-body rate is beyond the gyro range FS_GYRO_MAX, its position or velocity is beyond any flight
-(POSITION_LIMIT_M, VELOCITY_LIMIT_MPS), or its position jumped from the previous accepted
+body rate is beyond the gyro range FS_GYRO_MAX (per axis, as a gyro saturates), it is farther
+from the local origin or faster than any flight (POSITION_LIMIT_M, VELOCITY_LIMIT_MPS), or its position jumped from the previous accepted
 sample by more than FS_POS_JUMP beyond what the velocity explains.  Each rejection is counted by
 reason in :attr:`SampleGuard.rejected`.
 
@@ -27,6 +27,7 @@ from flightctl.geometry import motor_curve_from_params
 
 POSITION_LIMIT_M = 1.0e5      # farther from the local origin than any flight of this vehicle
 VELOCITY_LIMIT_MPS = 100.0    # faster than any flight of this vehicle
+_P2, _V2 = POSITION_LIMIT_M ** 2, VELOCITY_LIMIT_MPS ** 2  # the checks compare squares (a NaN fails them)
 REASONS = ("non_finite", "unsupported_frame", "quaternion", "rate_range", "position_range",
            "velocity_range", "position_jump")
 
@@ -50,21 +51,28 @@ class SampleGuard:
         """'' and the sample accepted (quaternion normalised in place), or the reason it is not."""
         m = sample.measurement
         p = self.params
-        problem = measurement_problem(m, p["FS_Q_TOL"])  # the one validity rule (control.types)
-        if problem:
-            return self._refuse(problem)
         position, velocity = m.position, m.velocity
-        wx, wy, wz = m.rates
         gyro_max = p["FS_GYRO_MAX"]
-        if not (-gyro_max <= wx <= gyro_max and -gyro_max <= wy <= gyro_max and -gyro_max <= wz <= gyro_max):
-            return self._refuse("rate_range")
-        px, py, pz = position
-        if not (-POSITION_LIMIT_M <= px <= POSITION_LIMIT_M and -POSITION_LIMIT_M <= py <= POSITION_LIMIT_M
-                and -POSITION_LIMIT_M <= pz <= POSITION_LIMIT_M):
-            return self._refuse("position_range")
-        vx, vy, vz = velocity
-        if not (-VELOCITY_LIMIT_MPS <= vx <= VELOCITY_LIMIT_MPS and -VELOCITY_LIMIT_MPS <= vy <= VELOCITY_LIMIT_MPS
-                and -VELOCITY_LIMIT_MPS <= vz <= VELOCITY_LIMIT_MPS):
+        try:  # the common case first: every range holds (a NaN fails each comparison)
+            wx, wy, wz = m.rates
+            px, py, pz = position
+            vx, vy, vz = velocity
+            qw, qx, qy, qz = m.quaternion
+            n2 = qw * qw + qx * qx + qy * qy + qz * qz
+            qn = math.sqrt(n2)
+            in_range = (-gyro_max <= wx <= gyro_max and -gyro_max <= wy <= gyro_max and -gyro_max <= wz <= gyro_max
+                        and px * px + py * py + pz * pz <= _P2 and vx * vx + vy * vy + vz * vz <= _V2
+                        and abs(qn - 1.0) <= p["FS_Q_TOL"])
+        except (TypeError, ValueError):
+            in_range = False
+        if not in_range:  # which check failed, in their order: the one validity rule first
+            problem = measurement_problem(m, p["FS_Q_TOL"])  # (control.types)
+            if problem:
+                return self._refuse(problem)
+            if not (-gyro_max <= wx <= gyro_max and -gyro_max <= wy <= gyro_max and -gyro_max <= wz <= gyro_max):
+                return self._refuse("rate_range")
+            if not px * px + py * py + pz * pz <= _P2:
+                return self._refuse("position_range")
             return self._refuse("velocity_range")
         last = self._last
         if last is not None:
@@ -73,10 +81,7 @@ class SampleGuard:
             allowed = p["FS_POS_JUMP"] + math.hypot(*v_last) * gap_s
             if math.dist(position, p_last) > allowed:
                 return self._refuse("position_jump")
-        qw, qx, qy, qz = m.quaternion
-        n2 = qw * qw + qx * qx + qy * qy + qz * qz
         if n2 != 1.0:
-            qn = math.sqrt(n2)
             m.quaternion = (qw / qn, qx / qn, qy / qn, qz / qn)
         self._last = (sample.time_usec, position, velocity)
         return ""

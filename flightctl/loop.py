@@ -47,7 +47,7 @@ from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
 from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_s, Shifted, Truncated,
                                 resolve_at_start, takeoff_trajectory)
-from flightctl.modes import (SCORED, Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
+from flightctl.modes import (Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
                              level_and_still, parameter_problems)
 from flightctl.sensor_input import SensorSample, TruthSample
 from flightctl.state_source import TruthScore, make_source
@@ -102,6 +102,7 @@ class FlightLoop:
         self.controller_factory = controller_factory or default_controller
         self._clock = transport.clock
         self._nominal_dt = 1.0 / float(options.rate_hz)
+        self._dt_range = (0.2 * self._nominal_dt, 5.0 * self._nominal_dt)  # a sample's dt, clamped (_act)
         self._delay_s = options.artificial_delay_s
         # the loop's own timing (latency, compute, deadlines): over a link, not in process
         self._timed = not getattr(transport, "synchronous", False)
@@ -149,7 +150,7 @@ class FlightLoop:
         self._in_step = False
         self._flown = False
         self._takeoff_end = math.inf
-        self._liftoff_z = -math.inf       # TAKEOFF: adaptation frozen until the vehicle climbed LIFTOFF_CLIMB_M
+        self._liftoff_z = None            # TAKEOFF: adaptation frozen until the vehicle climbed LIFTOFF_CLIMB_M (None: off)
         self._mission_trajectory = None
         self._hold_start = 0.0
         self._last_alarm_s = -math.inf
@@ -331,13 +332,13 @@ class FlightLoop:
         if self.t0_usec is None:
             self.t0_usec = time_usec
             self._start(sample)
-        nominal_dt = self._nominal_dt
         last = self.last_time_usec
         if last is None:
-            dt = nominal_dt
+            dt = self._nominal_dt
         else:  # the samples' own clock; clamped against a glitch (PX4 clamps dt the same way)
             dt = (time_usec - last) * 1e-6
-            dt = 0.2 * nominal_dt if dt < 0.2 * nominal_dt else (5.0 * nominal_dt if dt > 5.0 * nominal_dt else dt)
+            dt_min, dt_max = self._dt_range
+            dt = dt_min if dt < dt_min else (dt_max if dt > dt_max else dt)
         self.last_time_usec = time_usec
         t = (time_usec - self.t0_usec) * 1e-6
         if self._state_lost:  # decided on this sample's state and time
@@ -349,13 +350,14 @@ class FlightLoop:
         trajectory = self.trajectory
         reference = trajectory.sample(t)  # the setpoint, once per step, handed in
         land = self.land
-        flown_mode = modes.mode
+        flown_mode, scored = modes.mode, modes.scored
         timed = self._timed
         if timed:
             compute_start = time.perf_counter_ns()
-        if measurement.position[2] >= self._liftoff_z:
-            self._liftoff_z = -math.inf  # off the ground: from here on the land detector decides
-        freeze = land.state.maybe_landed or not modes.flying or (flown_mode is Mode.TAKEOFF and self._liftoff_z > -math.inf)
+        liftoff_z = self._liftoff_z
+        if liftoff_z is not None and measurement.position[2] >= liftoff_z:
+            self._liftoff_z = liftoff_z = None  # off the ground: from here on the land detector decides
+        freeze = land.state.maybe_landed or not modes.flying or (liftoff_z is not None and flown_mode is Mode.TAKEOFF)
         out, commands, flags = guarded_step(self.controller, measurement, reference, dt, freeze, self.params)
         if self._delay_s:
             end = time.perf_counter() + self._delay_s
@@ -394,21 +396,21 @@ class FlightLoop:
             self._origin_sent = origin
             if origin is not None:
                 transport.send_origin(origin)
-        transport.send_step(time_usec, reference, commands, modes.armed, flown_mode in SCORED)
+        transport.send_step(time_usec, reference, commands, modes.armed, scored)
         if timed:
             sent_ns = transport.now_ns()
             realtime = transport.realtime
             # when the next sample is due (LOOP_SPIN_US): lockstep answers at once, real time a period on
-            self._next_sample_due = received_ns * 1e-9 + nominal_dt if realtime else sent_ns * 1e-9
+            self._next_sample_due = received_ns * 1e-9 + self._nominal_dt if realtime else sent_ns * 1e-9
             self.stats.record(received_ns, compute_ns, sent_ns, dt if realtime else None)
         else:
             sent_ns = received_ns
             self.stats.steps += 1
         # what only scores the step comes after its command left (the latency is the command's)
         if self.truth_score.truth_samples:
-            self.truth_score.step(time_usec, measurement, reference, flown_mode in SCORED, self.state_source)
+            self.truth_score.step(time_usec, measurement, reference, scored, self.state_source)
         p, r = measurement.position, reference.position
-        if flown_mode in SCORED:  # the planned flight: what the summary's figures score
+        if scored:  # the planned flight (SCORED modes): what the summary's figures score
             ex, ey, ez = p[0] - r[0], p[1] - r[1], p[2] - r[2]
             sq = ex * ex + ey * ey + ez * ez
             self.sum_sq_position += sq
@@ -427,7 +429,7 @@ class FlightLoop:
                 observer.write_step(t, sample, out, self.controller, commands, latency_us, flown_mode)
         if self._auto_arm_pending and t >= self._auto_arm_next_t:
             self._retry_auto_arm(t, sample)
-        if self._flown and modes.mode is Mode.DISARMED:
+        if self._flown and not modes.armed:  # disarmed
             self._finish(self._end_of_flight())
         elif self._stop_deadline is not None and not modes.armed:
             self._finish("signal")  # the sample after motors to zero answered: leave now

@@ -69,6 +69,10 @@ class Mode(Enum):
     def __str__(self) -> str:
         return self.name.lower()
 
+    # members are singletons: hash them by identity (C), not Enum's hash of the name (Python), as
+    # the loop asks ``mode in SCORED`` on every step
+    __hash__ = object.__hash__
+
 
 ARMED = frozenset({Mode.GROUND, Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND, Mode.FAILSAFE})
 FLYING = frozenset({Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND})  # closed loop on the controller
@@ -76,6 +80,10 @@ SCORED = frozenset({Mode.TAKEOFF, Mode.MISSION})  # the planned flight, which th
 PX4_SUB_MODE = {Mode.DISARMED: PX4_AUTO_LOITER, Mode.GROUND: PX4_AUTO_LOITER, Mode.TAKEOFF: PX4_AUTO_TAKEOFF,
                 Mode.MISSION: PX4_AUTO_MISSION, Mode.HOLD: PX4_AUTO_LOITER, Mode.LAND: PX4_AUTO_LAND,
                 Mode.FAILSAFE: PX4_AUTO_LAND}
+# plain module globals for the per-step checks: an Enum member's attribute access (Mode.GROUND)
+# costs 0.2 us on Python 3.11, a global 20 ns
+_DISARMED, _GROUND, _TAKEOFF, _MISSION, _HOLD, _LAND = (Mode.DISARMED, Mode.GROUND, Mode.TAKEOFF, Mode.MISSION,
+                                                        Mode.HOLD, Mode.LAND)
 STATE_ACT_HOLD_DESCEND, STATE_ACT_DESCEND = 0, 1
 GCS_ACT_NONE, GCS_ACT_HOLD, GCS_ACT_LAND = 0, 1, 2
 TERM_ACT_LAND, TERM_ACT_HOLD = 0, 1
@@ -208,10 +216,12 @@ class ModeMachine:
 
     @mode.setter
     def mode(self, mode: Mode) -> None:
-        """Also sets ``armed``, ``flying`` and ``in_failsafe``, which the loop reads every step."""
+        """Also sets ``armed``, ``flying``, ``scored`` and ``in_failsafe``, which the loop reads
+        every step."""
         self._mode = mode
         self.armed = mode in ARMED
         self.flying = mode in FLYING
+        self.scored = mode in SCORED
         self.in_failsafe = mode is Mode.FAILSAFE
 
     def _go(self, new: Mode, reason: str) -> None:
@@ -284,26 +294,26 @@ class ModeMachine:
         ended (on the ground, cut by a --duration limit, or in the air); a landing is over
         (landed for COM_DISARM_LAND); the vehicle waited armed on the ground too long
         (COM_DISARM_PRFLT).  ``idle_for_s``: time since the vehicle was armed on the ground."""
-        mode = self.mode
-        if mode is Mode.GROUND and self.takeoff_pending:
+        mode = self._mode
+        if mode is _GROUND and self.takeoff_pending:
             if idle_for_s >= float(params["COM_SPOOLUP_TIME"]):
-                self._go(Mode.TAKEOFF, "taking off")
-        elif mode is Mode.TAKEOFF and takeoff_done:
-            self._go(Mode.MISSION, "takeoff complete")
-        elif mode is Mode.MISSION and trajectory_done:
+                self._go(_TAKEOFF, "taking off")
+        elif mode is _TAKEOFF and takeoff_done:
+            self._go(_MISSION, "takeoff complete")
+        elif mode is _MISSION and trajectory_done:
             self.mission_completed = True
             if ends_on_ground:
-                self._go(Mode.LAND, "mission complete: landing")
+                self._go(_LAND, "mission complete: landing")
             elif truncated:
-                self._go(Mode.LAND, "mission complete (duration limit): landing")
+                self._go(_LAND, "mission complete (duration limit): landing")
             elif self.then == "land":
-                self._go(Mode.LAND, "mission complete: landing (then land)")
+                self._go(_LAND, "mission complete: landing (then land)")
             else:
-                self._go(Mode.HOLD, "mission complete: holding at its last point")
-        elif mode is Mode.LAND and landed_for_s >= float(params["COM_DISARM_LAND"]):
-            self._go(Mode.DISARMED, "landed")
-        elif mode is Mode.GROUND and 0.0 < float(params["COM_DISARM_PRFLT"]) <= idle_for_s:
-            self._go(Mode.DISARMED, f"no takeoff for {float(params['COM_DISARM_PRFLT']):g} s (COM_DISARM_PRFLT): disarmed")
+                self._go(_HOLD, "mission complete: holding at its last point")
+        elif mode is _LAND and landed_for_s >= float(params["COM_DISARM_LAND"]):
+            self._go(_DISARMED, "landed")
+        elif mode is _GROUND and 0.0 < float(params["COM_DISARM_PRFLT"]) <= idle_for_s:
+            self._go(_DISARMED, f"no takeoff for {float(params['COM_DISARM_PRFLT']):g} s (COM_DISARM_PRFLT): disarmed")
 
     def on_state_lost(self, facts: Facts, action: int) -> None:
         """No state sample for FS_STATE_T (FS_STATE_ACT is ``action``)."""

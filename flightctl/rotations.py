@@ -51,6 +51,31 @@ def quat_to_matrix(q: Quat) -> Mat3:
             (2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)))
 
 
+def rotate(q: Quat, v: Vec3) -> Vec3:
+    """R v for R = quat_to_matrix(q): body -> world.  The same arithmetic in the same order as
+    ``mat_vec(quat_to_matrix(q), v)``, so the same bits, without building the matrix."""
+    w, x, y, z = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    a, b, c = v
+    return ((1.0 - 2.0 * (yy + zz)) * a + 2.0 * (xy - wz) * b + 2.0 * (xz + wy) * c,
+            2.0 * (xy + wz) * a + (1.0 - 2.0 * (xx + zz)) * b + 2.0 * (yz - wx) * c,
+            2.0 * (xz - wy) * a + 2.0 * (yz + wx) * b + (1.0 - 2.0 * (xx + yy)) * c)
+
+
+def rotate_inverse(q: Quat, v: Vec3) -> Vec3:
+    """R^T v: world -> body; the bits of ``mat_t_vec(quat_to_matrix(q), v)``."""
+    w, x, y, z = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    a, b, c = v
+    return ((1.0 - 2.0 * (yy + zz)) * a + 2.0 * (xy + wz) * b + 2.0 * (xz - wy) * c,
+            2.0 * (xy - wz) * a + (1.0 - 2.0 * (xx + zz)) * b + 2.0 * (yz + wx) * c,
+            2.0 * (xz + wy) * a + 2.0 * (yz - wx) * b + (1.0 - 2.0 * (xx + yy)) * c)
+
+
 def euler_to_quat(phi: float, theta: float, psi: float) -> Quat:
     """ZYX Euler angles (roll phi, pitch theta, yaw psi) to the quaternion of R = Rz Ry Rx (eq 3)."""
     cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)

@@ -32,7 +32,7 @@ import numpy as np
 
 from flightctl.atmosphere import (earth_field_ned_gauss, isa_pressure_altitude_m, isa_pressure_hpa,
                                   isa_temperature_degc)
-from flightctl.rotations import mat_t_vec, quat_to_matrix
+from flightctl.rotations import rotate_inverse
 
 _CHUNK = 1024
 
@@ -198,7 +198,7 @@ class RawSensors:
         fields_updated = FIELDS_ACCEL | FIELDS_GYRO
         if self._next_mag_us is None or time_us >= self._next_mag_us - 0.5:
             self._next_mag_us = (time_us if self._next_mag_us is None else self._next_mag_us) + self._mag_period_us
-            true_field = mat_t_vec(quat_to_matrix(q_body_to_ned), self.field_ned)
+            true_field = rotate_inverse(q_body_to_ned, self.field_ned)
             self.mag_fields = self._mag.apply(true_field, self._mag_rng.row())
             fields_updated |= FIELDS_MAG
         if self._next_baro_us is None or time_us >= self._next_baro_us - 0.5:

@@ -16,7 +16,7 @@ from flightctl.frames import (PX4_SITL_HOME, Home, course_over_ground_cdeg, grou
                               ned_to_body_frd, ned_to_geodetic, ned_to_global_int, quat_nwu_to_ned,
                               rates_flu_to_frd, vec_flu_to_frd, vec_mps_to_cmps, vec_nwu_to_ned)
 from flightctl.link import mavlink
-from flightctl.rotations import mat_t_vec, mat_vec, quat_to_matrix
+from flightctl.rotations import rotate, rotate_inverse
 
 from .raw_sensors import RawSensors, raw_spec_from_params
 
@@ -71,7 +71,7 @@ def hil_state_quaternion_msg(mav, time_us: int, plant, wind_nwu_mps, specific_fo
     lat, lon, alt_mm = ned_to_global_int(vec_nwu_to_ned(plant.position), home)
     v_cmps = vec_mps_to_cmps(vec_nwu_to_ned(velocity_nwu))
     airspeed_cmps = max(0, mps_to_cmps(math.dist(velocity_nwu, wind_nwu_mps)))
-    accel_world = mat_vec(quat_to_matrix(plant.quaternion), specific_force_flu_mps2)
+    accel_world = rotate(plant.quaternion, specific_force_flu_mps2)
     acc = vec_nwu_to_ned((accel_world[0], accel_world[1], accel_world[2] - GRAVITY_MPS2))
     return mav.hil_state_quaternion_encode(time_us, q_ned, rates[0], rates[1], rates[2], lat, lon, alt_mm,
                                            v_cmps[0], v_cmps[1], v_cmps[2], airspeed_cmps, airspeed_cmps,
@@ -206,7 +206,7 @@ class SampleComposer:
         specific_force = plant.specific_force_body(sim.wind_now)
         contact_dv = plant.take_contact_dv()
         if contact_dv != (0.0, 0.0, 0.0):  # a touchdown in this sample period: the IMU's spike
-            impulse = mat_t_vec(quat_to_matrix(plant.quaternion), contact_dv)
+            impulse = rotate_inverse(plant.quaternion, contact_dv)
             period_s = self.sample_period_us * 1e-6
             specific_force = tuple(f + d / period_s for f, d in zip(specific_force, impulse))
         q_ned = quat_nwu_to_ned(plant.quaternion)

@@ -10,7 +10,7 @@ from flightctl import atmosphere as atm
 from flightctl import frames as fr
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.rotations import euler_to_quat, mat_t_vec, mat_vec, quat_multiply, quat_normalize, \
-    quat_to_euler, quat_to_matrix
+    quat_to_euler, quat_to_matrix, rotate, rotate_inverse
 
 pytestmark = pytest.mark.unit
 
@@ -50,6 +50,16 @@ def test_quaternion_round_trip_and_unit_norm():
     for q in random_quats(20):
         assert fr.quat_ned_to_nwu(fr.quat_nwu_to_ned(q)) == q
         assert math.fsum(c * c for c in fr.quat_nwu_to_ned(q)) == pytest.approx(1.0)
+
+
+def test_rotate_gives_the_bits_of_the_matrix_product():
+    """rotate / rotate_inverse skip building R but must not change a bit of R v / R^T v: the
+    in-process transport rotates ODOMETRY's velocity with them as flightctl decodes it."""
+    rng = random.Random(7)
+    for q in random_quats(2000):
+        v = (rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-50, 50))
+        assert rotate(q, v) == mat_vec(quat_to_matrix(q), v)
+        assert rotate_inverse(q, v) == mat_t_vec(quat_to_matrix(q), v)
 
 
 def test_body_rotation_round_trip():

@@ -152,6 +152,31 @@ BAD_SAMPLES = {  # sample index -> (field changes on its ODOMETRY, the reason co
 }
 
 
+GOOD = dict(position=(1.0, 2.0, 3.0), velocity=(0.5, -0.5, 0.1), quaternion=(1.0, 0.0, 0.0, 0.0), rates=(0.1, 0.0, -0.1))
+
+
+@pytest.mark.parametrize("changes, reason", [
+    ({}, ""),
+    ({"position": (math.nan, 2.0, 3.0), "rates": (99.0, 0.0, 0.0)}, "non_finite"),  # the validity rule first
+    ({"rates": (0.1, 0.0)}, "non_finite"),                       # three numbers, not two
+    ({"quaternion": (0.9, 0.0, 0.0, 0.0), "velocity": (1e4, 0.0, 0.0)}, "quaternion"),
+    ({"rates": (0.0, -99.0, 0.0), "position": (3e6, 0.0, 0.0)}, "rate_range"),
+    ({"position": (8.0e4, 8.0e4, 0.0)}, "position_range"),       # 113 km from the origin
+    ({"velocity": (0.0, 80.0, 80.0)}, "velocity_range"),         # 113 m/s
+    ({"quaternion": (1.0 + 5e-4, 0.0, 0.0, 0.0)}, ""),           # within FS_Q_TOL: accepted, normalised
+])
+def test_sample_guard_names_the_first_failed_check(changes, reason):
+    """The guard's fast path accepts exactly what its ordered checks accept, and a rejected sample
+    is named by the first check it fails (the validity rule, then the gyro, position and velocity
+    ranges); distance and speed are limited, the rates per axis."""
+    guard = SampleGuard(default_params().as_dict())
+    sample = StateSample(1000, Measurement(**{**GOOD, **changes}), "odometry")
+    assert guard.check(sample) == reason
+    assert sum(guard.rejected.values()) == (1 if reason else 0)
+    if not reason:
+        assert math.fsum(c * c for c in sample.measurement.quaternion) == pytest.approx(1.0, abs=1e-15)
+
+
 def test_absurd_samples_are_rejected_before_the_estimator_and_counted():
     """Sample k carries, after its good ODOMETRY, a newer copy with one absurd field: the copy is
     dropped before the estimator and counted by reason; the good one is acted on."""

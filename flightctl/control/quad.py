@@ -198,7 +198,7 @@ class QuadController:
             att.xi = xi_des = (xi_des[0], xi_des[1], xi_des[2], yaw_des)
         thrusts = self.inner.step(xi, xi_dot, xi_des, att.xi_dot, att.xi_ddot, dt, freeze=freeze)
         motor = self.model.motor
-        commands = [motor.command(tt) for tt in thrusts]
+        commands = motor.commands(thrusts)
         saturated = self.inner.status.saturated
         if self.lead is not None:  # MOT_TAU: lead the rotors' lag (the thrusts reported are the commanded)
             commands, clipped = self.lead.command(commands)

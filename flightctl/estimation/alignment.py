@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 from flightctl.constants import GRAVITY_MPS2
-from flightctl.rotations import euler_to_quat, mat_vec, quat_to_matrix
+from flightctl.rotations import euler_to_quat, rotate
 
 REST_TAU_S = 0.5
 GPS_RECENT_US = 1_000_000
@@ -136,7 +136,7 @@ class Aligner:
         yaw = 0.0
         if self._nm:
             m = tuple(c / self._nm for c in self._m)
-            mh = mat_vec(quat_to_matrix(euler_to_quat(roll, pitch, 0.0)), m)
+            mh = rotate(euler_to_quat(roll, pitch, 0.0), m)
             yaw = wrap_pi(declination - math.atan2(mh[1], mh[0]))
         return euler_to_quat(roll, pitch, yaw), roll, pitch, yaw
 

@@ -36,6 +36,8 @@ from ..simulation import STARTS, Simulation, control_divider, initial_state
 from .transport import InProcessVehicle
 
 DIVERGENCE_POSITION_ERROR_M = 5.0
+_DIVERGENCE_SQ_M2 = DIVERGENCE_POSITION_ERROR_M ** 2
+_TWO_PI = 2.0 * math.pi
 CONTROLLERS = ("ndo", "px4_pid")
 AFTER_MISSION_S = 30.0
 ESTIMATOR_READY_S = 20.0  # an estimated flight first aligns and passes its GPS checks (EKF2_REQ_GPS_H 10 s)  # without a duration, the simulation ends this long after the mission (a hold never ends)
@@ -197,16 +199,18 @@ class _TruthScore:
         xi_des = out.attitude_reference.xi
         state = plant.state
         ref = out.reference.position
-        o = self._origin_offset()
+        o = self._offset if self._offset is not None else self._origin_offset()
         ex, ey, ez = state[0] - o[0] - ref[0], state[1] - o[1] - ref[1], state[2] - o[2] - ref[2]
         sq_position = ex * ex + ey * ey + ez * ez
         self.steps += 1
         self.sum_sq_position += sq_position
         if not sq_position <= self.max_sq_position:  # also NaN: max() would keep the old value
             self.max_sq_position = sq_position if sq_position == sq_position else math.inf
-        true_xi = _true_xi(plant, xi_des)
-        e0, e1, e2, e3 = (true_xi[0] - xi_des[0], true_xi[1] - xi_des[1], true_xi[2] - xi_des[2],
-                          true_xi[3] - xi_des[3])
+        # the plant's xi = [z, phi, theta, psi], its yaw taken the short way round from psi_des
+        phi, theta, psi = quat_to_euler(state[6:10])
+        psi_des = xi_des[3]
+        psi = psi_des + math.remainder(psi - psi_des, _TWO_PI)
+        e0, e1, e2, e3 = state[2] - xi_des[0], phi - xi_des[1], theta - xi_des[2], psi - psi_des
         self.sum_sq_xi += e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
         if out.saturated:
             self.saturated += 1
@@ -217,8 +221,8 @@ class _TruthScore:
             self.sum_sq_thrust_change += d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3
         self._last_thrusts = (t0, t1, t2, t3)
         if self.recorder is not None:
-            self.recorder.add(t, self.transport.sim, controller, out, true_xi, sample.measurement)
-        if not (sq_position < DIVERGENCE_POSITION_ERROR_M ** 2):  # also NaN
+            self.recorder.add(t, self.transport.sim, controller, out, (state[2], phi, theta, psi), sample.measurement)
+        if not (sq_position < _DIVERGENCE_SQ_M2):  # also NaN
             self.diverged = True
             self.transport.close(f"diverged: true position error {math.sqrt(sq_position):.2f} m "
                                  f"> {DIVERGENCE_POSITION_ERROR_M:g} m at t = {t:.3f} s")
@@ -236,14 +240,6 @@ class _TruthScore:
         if self.recorder is not None:
             result.record = self.recorder.arrays()
         return result
-
-
-def _true_xi(plant, xi_des):
-    """The plant's xi = [z, phi, theta, psi], its yaw taken the short way round from psi_des."""
-    state = plant.state
-    phi, theta, psi = quat_to_euler(state[6:10])
-    psi = xi_des[3] + math.remainder(psi - xi_des[3], 2.0 * math.pi)
-    return (state[2], phi, theta, psi)
 
 
 class _Recorder:

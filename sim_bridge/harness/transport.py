@@ -30,7 +30,7 @@ from typing import Callable, Optional
 from flightctl.control.types import Measurement
 from flightctl.link import LinkClosedError
 from flightctl.messages import StateSample
-from flightctl.rotations import mat_t_vec, mat_vec, quat_to_matrix
+from flightctl.rotations import rotate, rotate_inverse
 
 from flightctl.frames import PX4_SITL_HOME, Home
 from flightctl.link import mavlink
@@ -97,11 +97,11 @@ class InProcessVehicle:
     def sample_us(self, k: int) -> int:
         return int(round(k * self.period_us))
 
-    def _build_raw(self):
+    def _build_raw(self, t_us: int):
         """Sample k's items (sensor and truth) as flightctl reads them off the wire."""
         mav, decode, feed = self._mav, self._wire_decoder.decode, self.input.feed
         items = []
-        for msg in self._composer.messages(int(round(self.k * self.period_us))):
+        for msg in self._composer.messages(t_us):
             item = feed(decode(bytearray(msg.pack(mav))))
             if item is not None:
                 items.append(item)
@@ -114,14 +114,14 @@ class InProcessVehicle:
         flipped (exact in floating point, and float32 rounding is symmetric), so this is bit for
         bit what flightctl.messages.sample_from_odometry makes of the ODOMETRY sim_bridge sends
         (tests/test_inprocess.py holds the two equal); it skips the wire's two frame flips."""
+        self._sample_us = t_us = int(round(self.k * self.period_us))
         if self.raw:
-            return self._build_raw()
+            return self._build_raw(t_us)
         position, velocity, q, rates = self.sim.measure()
-        v_body = mat_t_vec(quat_to_matrix(q), velocity)            # ODOMETRY's child-frame velocity
+        v_body = rotate_inverse(q, velocity)            # ODOMETRY's child-frame velocity
         f = _F32x13.unpack(_F32x13.pack(*position, *q, *v_body, *rates))
         q32 = f[3:7]
-        return StateSample(int(round(self.k * self.period_us)),
-                           Measurement(f[0:3], mat_vec(quat_to_matrix(q32), f[7:10]), q32, f[10:13]),
+        return StateSample(t_us, Measurement(f[0:3], rotate(q32, f[7:10]), q32, f[10:13]),
                            "odometry")
 
     def receive(self, timeout: float, spin: float, last_time_usec):
@@ -158,8 +158,7 @@ class InProcessVehicle:
         """Taken when it answers the current sample (as the lockstep endpoint takes it), else
         counted stale; float32 and decoded exactly as HIL_ACTUATOR_CONTROLS."""
         sample = self._sample
-        sample_us = int(round(self.k * self.period_us))
-        if self._pending is not None or sample is None or time_usec != sample_us:
+        if self._pending is not None or sample is None or time_usec != self._sample_us:
             self.stale_commands += 1
             return
         controls = _F32x4.unpack(_F32x4.pack(*commands))

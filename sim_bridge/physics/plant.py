@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 from flightctl.constants import GRAVITY_MPS2
 from flightctl.geometry import rotor_command
-from flightctl.rotations import Vec3, euler_rates_to_body_rates, euler_to_quat, mat_t_vec, \
-    quat_conjugate, quat_multiply, quat_normalize, quat_to_euler, quat_to_matrix
+from flightctl.rotations import Vec3, euler_rates_to_body_rates, euler_to_quat, \
+    quat_conjugate, quat_multiply, quat_normalize, quat_to_euler, quat_to_matrix, rotate_inverse
 
 from .aero import aerodynamic_disturbance
 from .rigid_body import ZERO6, rk4_step, state_derivative
@@ -173,9 +173,9 @@ class Plant:
     def specific_force_body(self, wind_world: Vec3 = (0.0, 0.0, 0.0)) -> Vec3:
         """What an accelerometer reads, body FLU (m/s^2): (a - g) rotated into the body."""
         if self.on_ground:
-            return mat_t_vec(quat_to_matrix(self.quaternion), (0.0, 0.0, GRAVITY_MPS2))
+            return rotate_inverse(self.quaternion, (0.0, 0.0, GRAVITY_MPS2))
         d = state_derivative(self.state, self.thrusts(), wind_world, self.vehicle, ZERO6, self.aero_on)
-        return mat_t_vec(quat_to_matrix(self.quaternion), (d[3], d[4], d[5] + GRAVITY_MPS2))
+        return rotate_inverse(self.quaternion, (d[3], d[4], d[5] + GRAVITY_MPS2))
 
     def take_contact_dv(self) -> Vec3:
         """The world-frame velocity change (m/s) the ground contacts imposed since the last call,
