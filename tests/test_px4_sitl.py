@@ -39,3 +39,28 @@ def test_a_real_px4_boots_arms_takes_off_holds_lands_and_disarms(tmp_path, mode)
     assert out.returncode == 0, out.stdout + out.stderr
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["hold_error_p95_m"] <= 0.5 and r["disarmed_by_itself"]
+
+
+def test_ekf2_compare_never_reads_an_earlier_runs_results(tmp_path, monkeypatch):
+    """tools/ekf2_compare.py run again into the same --out: a flight that fails this time is an
+    error, not the earlier run's figures (its summaries removed before each flight; the earlier
+    log directory removed too, which flightctl would refuse to overwrite)."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import ekf2_compare
+    work = tmp_path / "flightctl_seed1"
+    (work / "log").mkdir(parents=True)
+    (work / "log" / "controller.csv").write_text("t,mode\n")
+    (work / "summary.json").write_text("{}")
+    (tmp_path / "px4_seed1.json").write_text("{}")
+    seen = []
+
+    def failing_run(cmd, **kwargs):
+        seen.append((work / "log").exists())
+        return subprocess.CompletedProcess(cmd, 1, "", "a flight that failed\n")
+    monkeypatch.setattr(ekf2_compare.subprocess, "run", failing_run)
+    args = ekf2_compare.argparse.Namespace(px4="/nonexistent", hold=1.0, alt=2.5, no_isolate=True, timeout=10)
+    with pytest.raises(RuntimeError, match="flightctl flight of seed 1 failed"):
+        ekf2_compare.fly_flightctl(args, 1, tmp_path)
+    with pytest.raises(RuntimeError, match="PX4 flight of seed 1 failed"):
+        ekf2_compare.fly_px4(args, 1, tmp_path)
+    assert seen == [False, False]  # flightctl got an empty --log directory to write

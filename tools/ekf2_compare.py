@@ -31,6 +31,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -54,8 +55,9 @@ def fly_px4(args, seed: int, out: Path) -> dict:
         cmd.append("--isolate")
     cmd += ["--", "--seed", str(seed)]
     print(f"PX4, seed {seed}: {' '.join(cmd)}", file=sys.stderr, flush=True)
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=args.timeout)
     path = out / f"px4_seed{seed}.json"
+    path.unlink(missing_ok=True)  # an earlier run's result must not stand in for a failed flight
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=args.timeout)
     if not path.exists():
         raise RuntimeError(f"PX4 flight of seed {seed} failed (exit {proc.returncode}): "
                            f"{(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
@@ -72,6 +74,11 @@ def fly_flightctl(args, seed: int, out: Path) -> dict:
     mission = work / "takeoff_and_hold.csv"
     mission.write_text(f"t,x,y,z\n0,0,0,{args.alt:g}\n{1.0 + args.hold:g},0,0,{args.alt:g}\n")
     summary, sim_summary = work / "summary.json", work / "sim_summary.json"
+    # this tool's own outputs of an earlier run in the same --out: gone, so that a failed flight
+    # cannot be read from them (and flightctl keeps a non-empty --log directory)
+    summary.unlink(missing_ok=True)
+    sim_summary.unlink(missing_ok=True)
+    shutil.rmtree(work / "log", ignore_errors=True)
     cmd = [sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
            "--est", "ekf", "--params", str(ROOT / "params" / "iris.params"), "--mission", str(mission),
            "--then", "land", "--gcs", "0", "--quiet", "--log", str(work / "log"), "--summary-json", str(summary),
