@@ -3,9 +3,9 @@
 In: :class:`SampleGuard` rejects a state sample before it reaches the estimator when it is not
 finite, its attitude quaternion is not unit within FS_Q_TOL (accepted ones are normalised), a
 body rate is beyond the gyro range FS_GYRO_MAX (per axis, as a gyro saturates), it is farther
-from the local origin or faster than any flight (POSITION_LIMIT_M, VELOCITY_LIMIT_MPS), or its position jumped from the previous accepted
-sample by more than FS_POS_JUMP beyond what the velocity explains.  Each rejection is counted by
-reason in :attr:`SampleGuard.rejected`.
+from the local origin or faster than any flight (POSITION_LIMIT_M, VELOCITY_LIMIT_MPS), or its
+position jumped from the previous accepted sample by more than FS_POS_JUMP beyond what the
+velocity explains.  Each rejection is counted by reason in :attr:`SampleGuard.rejected`.
 
 Controller: :func:`guarded_step` is the controller's step as every way of flying takes it (the
 MAVLink flight loop and the in-process harness alike, through flightctl.loop.FlightLoop): when

@@ -118,7 +118,7 @@ class InProcessVehicle:
         if self.raw:
             return self._build_raw(t_us)
         position, velocity, q, rates = self.sim.measure()
-        v_body = rotate_inverse(q, velocity)            # ODOMETRY's child-frame velocity
+        v_body = rotate_inverse(q, velocity)  # ODOMETRY's child-frame velocity
         f = _F32x13.unpack(_F32x13.pack(*position, *q, *v_body, *rates))
         q32 = f[3:7]
         return StateSample(t_us, Measurement(f[0:3], rotate(q32, f[7:10]), q32, f[10:13]),
