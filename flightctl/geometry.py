@@ -135,9 +135,8 @@ class MotorCurve:
         """:meth:`command` of each rotor's thrust (the controller's, every step)."""
         if self.kind != "quadratic":
             return [self.command(t) for t in thrusts_n]
-        t_max, sqrt = self.thrust_max, math.sqrt
-        # rotor_command inline, the same arithmetic
-        return [(0.0 if not t > 0.0 else (1.0 if t >= t_max else sqrt(t / t_max))) for t in thrusts_n]
+        t_max = self.thrust_max
+        return [rotor_command(t, t_max) for t in thrusts_n]
 
     def thrust(self, command: float) -> float:
         """The thrust (N) of a command u in [0, 1] (armed)."""
