@@ -162,8 +162,9 @@ def without_spin(tmp: Path) -> tuple[Path, Path]:
 
 def bench_echo_floor(count: int = 3000, spin: bool = False) -> dict:
     """Round trip of one sample as sim_bridge sends it (the sensors' datagram, ODOMETRY and
-    HIL_SENSOR, then the truth's, HIL_STATE_QUATERNION) -> one answer datagram
-    (POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS), against
+    HIL_SENSOR, then the truth's, HIL_STATE_QUATERNION) -> its HIL_ACTUATOR_CONTROLS, answered as
+    flightctl answers (the command, then POSITION_TARGET_LOCAL_NED in a datagram of its own) and
+    timed as sim_bridge times its round trip (until the command), against
     a peer that only parses and answers (no physics, no controller).  ``spin``: both ends
     busy-poll, as flightctl and sim_bridge do with LOOP_SPIN_US and SIM_SPIN_US."""
     from pymavlink.dialects.v20 import common as mavlink
@@ -191,15 +192,17 @@ def bench_echo_floor(count: int = 3000, spin: bool = False) -> dict:
             t0 = time.perf_counter_ns()
             sock.sendto(sensors, ("127.0.0.1", port))
             sock.sendto(state.pack(mav), ("127.0.0.1", port))
-            got = 0
+            got = []  # the command, then the target
             give_up = time.monotonic() + 2.0
-            while got < 2 and time.monotonic() < give_up:
+            while len(got) < 2 and time.monotonic() < give_up:
                 try:
                     data = sock.recv(2048)
                 except BlockingIOError:
                     continue
-                got += len(mav.parse_buffer(data) or [])
-            samples.append((time.perf_counter_ns() - t0) * 1e-3)
+                for msg in mav.parse_buffer(data) or []:
+                    got.append(msg)
+                    if msg.get_type() == "HIL_ACTUATOR_CONTROLS":
+                        samples.append((time.perf_counter_ns() - t0) * 1e-3)
         return percentiles(samples[100:])
     finally:
         peer.wait(timeout=10)

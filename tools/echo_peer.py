@@ -46,9 +46,11 @@ def main() -> int:
         last = time.monotonic()
         for msg in mav.parse_buffer(data) or []:
             if msg.get_type() == "ODOMETRY":
-                target = mav.position_target_local_ned_encode(0, 1, 0, *([0.0] * 11))
+                # as flightctl answers: the command, then the target in a datagram of its own
                 command = mav.hil_actuator_controls_encode(msg.time_usec, [0.5] * 4 + [0.0] * 12, 129, 0)
-                sock.sendto(target.pack(mav) + command.pack(mav), peer)
+                sock.sendto(command.pack(mav), peer)
+                target = mav.position_target_local_ned_encode(0, 1, 0, *([0.0] * 11))
+                sock.sendto(target.pack(mav), peer)
                 answered += 1
     return 0
 
