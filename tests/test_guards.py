@@ -381,6 +381,11 @@ def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in
         wait("PARAM_VALUE", lambda m: m.param_id == "MOT_T_MAX" and m.param_value == 4.0)  # kept
         wait("STATUSTEXT", lambda m: "VEH_MASS" in m.text)  # chunked: the end of the reason
         assert "MOT_T_MAX 1 refused: thrust-to-weight 0.70 < 1.2" in "".join(gcs.texts[-2:])
+        # Lockstep runs several times faster than real time, and our HEARTBEAT is sent once a second
+        # of wall clock: with PX4's 10 s COM_DISARM_PRFLT the armed-on-the-ground phase could be
+        # over before one was sent. Never disarm for that here (0), so the phase waits for us.
+        link.mav.param_set_send(1, 1, b"COM_DISARM_PRFLT", 0.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        wait("PARAM_VALUE", lambda m: m.param_id == "COM_DISARM_PRFLT" and m.param_value == 0.0)
         assert command(arm, 1) == mavlink.MAV_RESULT_ACCEPTED
         wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == px4_mode(Mode.GROUND))
         assert command(mavlink.MAV_CMD_NAV_TAKEOFF) == mavlink.MAV_RESULT_ACCEPTED
