@@ -406,6 +406,7 @@ class FlightLoop:
         else:
             sent_ns = received_ns
             self.stats.steps += 1
+        self.state_source.after_command()  # the estimator's filter step for this sample, off the critical path
         # what only scores the step comes after its command left (the latency is the command's)
         if self.truth_score.truth_samples:
             self.truth_score.step(time_usec, measurement, reference, scored, self.state_source)

@@ -74,11 +74,15 @@ class EkfSource:
         last = self._last_imu_us
         dt = self._nominal_dt if last is None else (t - last) * 1e-6
         self._last_imu_us = t
-        est.predict(item.imu, dt)
+        est.predict(item.imu, dt, defer_filter=True)  # its filter step after the command: after_command()
         out = self.estimate = est.output()
         if out.measurement is None:
             return None
         return StateSample(t, out.measurement, "ekf")
+
+    def after_command(self) -> None:
+        """The step's command has left: the filter step its sample brought (Estimator.catch_up)."""
+        self.estimator.catch_up()
 
     def status(self) -> dict:
         e = self.estimate
@@ -104,6 +108,9 @@ class OdometrySource:
     def accept(self, item) -> Optional[StateSample]:
         return item if isinstance(item, StateSample) else None
 
+    def after_command(self) -> None:
+        pass
+
     def status(self) -> dict:
         return {}
 
@@ -127,6 +134,9 @@ class TruthSource:
         if self.origin is None:  # the first truth sample is the local origin
             self.origin = frames.Home(item.lat_deg, item.lon_deg, item.alt_m)
         return StateSample(item.time_usec, item.measurement(self.origin), "truth")
+
+    def after_command(self) -> None:
+        pass
 
     def status(self) -> dict:
         return {}

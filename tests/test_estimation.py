@@ -317,6 +317,47 @@ def test_constant_rotation_tracks_and_makes_the_accelerometer_bias_observable():
     assert max(v for t, v in error.items() if t >= 35.0) < 0.35 * DEG
 
 
+@pytest.mark.unit
+def test_a_deferred_filter_step_changes_only_when_its_correction_shows():
+    """predict(defer_filter=True), output(), catch_up() -- what the flight loop does to send its
+    command before the filter step -- against predict() alone, on a biased IMU turning in yaw with
+    GPS, barometer and magnetometer: after each catch_up the filter (state, biases, covariance) is
+    the same to the bit; so is the output of every sample that brought no filter step, and of every
+    one that did, the output differs only by that step's correction.  An estimator never told to
+    catch up (a sample refused before its command) runs the pending step at its next call, before
+    that call's sample is queued: its filter is always one sample behind, and the same."""
+    sc = Scenario(Turntable(rate=(0.0, 0.0, 0.5), start=8.0, ramp=2.0), 20.0, imu=BIASED, gps=GOOD_GPS, seed=6)
+    now, deferred, lazy = (Estimator(params(EKF2_REQ_GPS_H=2.0)) for _ in range(3))
+    filter_of = lambda e: (e.q, tuple(e.v), tuple(e.p), tuple(e.bg), tuple(e.ba), e.hb, e.time_us, e.P.copy())  # noqa: E731
+    steps = same_outputs = 0
+    for s in samples_of(sc):
+        previous, was_aligned = filter_of(now.ekf), now.aligned  # (the alignment itself is not deferred)
+        feed(now, s, landed=True)
+        for m in s.messages:  # the messages first: each call catches up before it queues
+            {GpsFix: lazy.fuse_gps, BaroSample: lazy.fuse_baro}.get(type(m), lazy.fuse_mag)(m)
+        lazy.predict(s.imu, s.dt, defer_filter=True)
+        *state, P = filter_of(lazy.ekf)
+        if was_aligned:
+            assert state == list(previous[:-1]) and np.array_equal(P, previous[-1]), s.time_usec
+        deferred.set_landed(True)
+        for m in s.messages:
+            {GpsFix: deferred.fuse_gps, BaroSample: deferred.fuse_baro}.get(type(m), deferred.fuse_mag)(m)
+        before_us = deferred.ekf.time_us
+        deferred.predict(s.imu, s.dt, defer_filter=True)
+        a, b = now.output().measurement, deferred.output().measurement
+        deferred.catch_up()
+        if deferred.ekf.time_us != before_us and deferred.aligned:  # a filter step ran (after the output)
+            steps += 1
+            same_outputs += a == b
+        else:
+            assert a == b, s.time_usec
+        *a, P_now = filter_of(now.ekf)
+        *b, P_deferred = filter_of(deferred.ekf)
+        assert a == b and np.array_equal(P_now, P_deferred), s.time_usec
+    assert now.aligned and now.origin is not None  # it aligned, took its origin and fused GPS
+    assert steps > 1500 and same_outputs < steps / 2  # the correction shows at its own sample
+
+
 @pytest.mark.physics
 def test_constant_acceleration():
     """A sled at 1 m/s^2 north for 8 s (reaching 7.75 m/s), no turn-on biases: during the

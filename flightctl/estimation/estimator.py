@@ -10,6 +10,13 @@ and health out.  Pure: every sample carries its own time, nothing here reads a c
     e = est.output()                     # Estimate: Measurement in NWU/FLU + sd + biases + flags
     if e.flags.aligned and e.flags.healthy: fly on e.measurement
 
+A flight loop that wants its command out first calls ``predict(imu, dt, defer_filter=True)``,
+flies on ``output()`` and then ``catch_up()``: the filter step of that sample (at the delayed
+horizon) runs after the command instead of before it, and its correction of the output predictor
+reaches the next sample's output, one IMU period later.  PX4 gets the same by running EKF2 in a
+thread of its own beside the rate controller.  Every other call catches up first, so the filter
+sees the same inputs in the same order.
+
 The ``fuse_*`` calls only check a sample and queue it with its time of validity (its receipt
 time minus the sensor's delay and half a filter period, as EKF2); the fusion itself happens in
 ``predict``, when the filter at the delayed horizon reaches that time.  So samples may be handed
@@ -76,6 +83,7 @@ class Estimator:
         """Take new parameter values.  Noises, gates, time constants and checks act from the next
         filter step; the ones PX4 marks reboot-required (EKF2_PREDICT_US, the delays, the initial
         uncertainties, EKF2_REQ_GPS_H) at the next ``reset()``."""
+        self.catch_up()
         self.cfg = EstimatorConfig.from_params(params)
         self._out.tau_vel, self._out.tau_pos = self.cfg.tau_vel, self.cfg.tau_pos
         self._gps_checks.cfg = self.cfg
@@ -89,6 +97,7 @@ class Estimator:
         self._active = cfg  # the configuration the structure (buffers, delays) was built with
         self.ekf.reset_state()
         self.aligned = False
+        self._filter_pending = False  # predict(defer_filter=True) left a filter step for catch_up()
         self._ds = None               # the down-sampler, configured from the first IMU sample's dt
         self._imu_buf: deque = deque()
         self._out = OutputPredictor(2, cfg.tau_vel, cfg.tau_pos)
@@ -124,18 +133,28 @@ class Estimator:
         self.flags = EstimatorFlags(landed=self._landed)
         self.counters.count_reset("explicit")
 
+    def catch_up(self) -> None:
+        """Run the filter step that ``predict(..., defer_filter=True)`` left pending, if any."""
+        if self._filter_pending:
+            self._filter_pending = False
+            self._filter_step()
+
     def set_landed(self, landed: bool) -> None:
         """The vehicle is on the ground (PX4's !in_air: disarmed, or the land detector says so).
         While landed and at rest the filter fuses zero velocity, zero body rate and a held
         position (as EKF2 does with its land detector's at_rest) and runs the GPS drift checks.
         The default after construction is landed, as PX4 boots; tell it when it takes off."""
+        self.catch_up()
         self._landed = bool(landed)
 
     # ---- inputs ----------------------------------------------------------------------------
-    def predict(self, imu, dt: float) -> None:
+    def predict(self, imu, dt: float, defer_filter: bool = False) -> None:
         """One IMU sample: ``imu.accel`` specific force m/s^2 and ``imu.gyro`` rad/s, body FRD,
         at ``imu.time_usec``; ``dt`` s since the previous sample.  Runs the output predictor and,
-        every EKF2_PREDICT_US, the filter at the delayed horizon with every measurement due."""
+        every EKF2_PREDICT_US, the filter at the delayed horizon with every measurement due
+        (``defer_filter``: that filter step waits for :meth:`catch_up`)."""
+        if self._filter_pending:
+            self.catch_up()
         t = imu.time_usec
         c = self.counters
         try:  # plain floats from here on (a numpy scalar would slow every operation after it)
@@ -184,7 +203,10 @@ class Estimator:
         self._imu_buf.append(entry)
         if self.aligned:
             self._out.push()
-            self._filter_step()
+            if defer_filter:
+                self._filter_pending = True
+            else:
+                self._filter_step()
         elif (still and self._rest.rest_us >= self._active.align_us and self._aligner.has_heading
               and len(self._imu_buf) == self._imu_buf.maxlen):
             self._align()
@@ -215,6 +237,7 @@ class Estimator:
 
     def fuse_gps(self, fix) -> None:
         """Queue a GPS fix (:class:`~.types.GpsFix`) after its quality checks."""
+        self.catch_up()
         try:  # a copy in plain floats: what is fused never holds a caller's numpy scalar
             vn, ve, vd = (float(x) for x in fix.vel_ned)
             fix = GpsFix(int(fix.time_usec), float(fix.lat_deg), float(fix.lon_deg), float(fix.alt_m), (vn, ve, vd),
@@ -240,6 +263,7 @@ class Estimator:
 
     def fuse_baro(self, sample) -> None:
         """Queue a barometer sample (:class:`~.types.BaroSample`): pressure hPa, else altitude m."""
+        self.catch_up()
         try:
             p = float(sample.pressure_hpa)
             h = float(isa_pressure_altitude_m(p)) if (p == p and p > 0.0) else float(sample.altitude_m)
@@ -254,6 +278,7 @@ class Estimator:
 
     def fuse_mag(self, sample) -> None:
         """Queue a magnetometer sample (:class:`~.types.MagSample`, gauss, body FRD)."""
+        self.catch_up()
         try:
             mx, my, mz = (float(x) for x in sample.field)
             finite = math.isfinite(mx + my + mz)
