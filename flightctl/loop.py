@@ -17,7 +17,9 @@ fly).  Both go through the same code from "a state sample arrived" to "rotor com
    in [0, 1];
 4. the mode machine (flightctl.modes) after the step: takeoff done, mission or landing ended;
    motors at zero unless flying;
-5. one answer per sample (the transport), statistics, the log and the step observers.
+5. one answer per sample (the transport); then what the answer did not need: the estimator's
+   filter step for this sample (``state_source.after_command``: its correction reaches the next
+   sample's output), statistics, the truth score, the log and the step observers.
 
 The flight mode is the mode machine's; the loop gives it the facts, carries out each transition
 (trajectory, controller reset, motors) and reports it: events log, STATUSTEXT, stderr.  Watchdogs
