@@ -375,7 +375,9 @@ def test_interrupted_command_resumes(reference, cluster, tmp_path):
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            if results.exists() and len(results.read_text().splitlines()) >= 1 + 4:
+            # at the first stored flight: a flight takes about 0.15 s here, so waiting for more let
+            # the whole campaign finish before the signal on a fast machine
+            if results.exists() and len(results.read_text().splitlines()) >= 1 + 1:
                 break
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
@@ -387,7 +389,7 @@ def test_interrupted_command_resumes(reference, cluster, tmp_path):
     assert proc.returncode == campaign.EXIT_INTERRUPTED, err
     assert "run the same command again to resume" in err
     stored = len(results.read_text().splitlines()) - 1
-    assert 4 <= stored < 20
+    assert 1 <= stored < 20
     assert campaign.main([str(reference["spec"]), "--out", str(out), "--scheduler",
                           cluster.scheduler_address, "--quiet", "--no-figures"]) == 0
     for name in ("flights.csv", "summary.csv"):
