@@ -375,8 +375,7 @@ def test_interrupted_command_resumes(reference, cluster, tmp_path):
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            # at the first stored flight: a flight takes about 0.15 s here, so waiting for more let
-            # the whole campaign finish before the signal on a fast machine
+            # at the first stored flight (a flight takes about 0.15 s here: the margin is the rest)
             if results.exists() and len(results.read_text().splitlines()) >= 1 + 1:
                 break
             time.sleep(0.05)

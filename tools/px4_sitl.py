@@ -55,7 +55,25 @@ MSG_INTERVALS_US = {mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 20000,
                     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20000,
                     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 20000,
                     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 100000,
-                    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1000000}
+                    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1000000,
+                    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 100000}
+
+
+def takeoff_report(latest: dict, home, target_alt: float) -> str:
+    """Where PX4 is and aims (local z, its setpoint, the global altitudes) against the home the
+    takeoff was commanded from: what a takeoff that stopped short was told and did."""
+    p, sp = latest.get("LOCAL_POSITION_NED"), latest.get("POSITION_TARGET_LOCAL_NED")
+    g, now = latest.get("GLOBAL_POSITION_INT"), latest.get("HOME_POSITION")
+    parts = [f"commanded to {target_alt:.2f} m AMSL from the home at {home.altitude * 1e-3:.2f} m AMSL, local z {home.z:.2f}"]
+    if now is not None:
+        parts.append(f"the home now {now.altitude * 1e-3:.2f} m AMSL, local z {now.z:.2f}")
+    if p is not None:
+        parts.append(f"PX4 at local z {p.z:.2f} (vz {p.vz:.2f})")
+    if sp is not None:
+        parts.append(f"its setpoint z {sp.z:.2f}")
+    if g is not None:
+        parts.append(f"at {g.alt * 1e-3:.2f} m AMSL, {g.relative_alt * 1e-3:.2f} m above the home")
+    return "; ".join(parts)
 
 
 class ToolError(Exception):
@@ -343,7 +361,10 @@ def fly(args) -> int:
             es = gcs.latest.get("EXTENDED_SYS_STATE")
             return (p is not None and es is not None and es.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
                     and abs(p.z - (home.z - args.alt)) < 0.15 and abs(p.vz) < 0.2)
-        gcs.wait(reached, args.flight_timeout, f"the takeoff to {args.alt:g} m", alive)
+        try:
+            gcs.wait(reached, args.flight_timeout, f"the takeoff to {args.alt:g} m", alive)
+        except ToolError as exc:  # say where PX4 is and what it aims at, in both of its frames
+            raise ToolError(f"{exc}; {takeoff_report(gcs.latest, home, target_alt)}", exc.status) from None
         t_hold0 = gcs.px4_time() + 1.0  # settled: the hold window starts a second later
         say(f"at {args.alt:g} m at PX4 t = {t_hold0 - 1.0:.2f} s; holding {args.hold:g} s")
         gcs.wait(lambda: gcs.px4_time() >= t_hold0 + args.hold, args.flight_timeout + args.hold * 3, "the hold", alive)

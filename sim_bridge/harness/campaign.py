@@ -148,7 +148,10 @@ def main(argv=None) -> int:
         print(f"  output: {out}")
         return 0
 
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # kill PID: stop cleanly, as Ctrl-C does
+    # Ctrl-C and kill PID stop cleanly, as flightctl and sim_bridge do: installed explicitly, since
+    # a process started in the background by a non-interactive shell inherits SIGINT ignored
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _raise_interrupt)
     started = time.monotonic()
     store = None
     run = {"flown": 0}  # what runs.jsonl records of this run

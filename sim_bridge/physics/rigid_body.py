@@ -148,8 +148,20 @@ def rk4_step(state, thrusts, wind_world, vehicle: VehicleParams, dt: float,
     k3 = f(state, sums, wind_world, vehicle, accel_noise, aero_on, k2, h)
     k4 = f(state, sums, wind_world, vehicle, accel_noise, aero_on, k3, dt)
     c = dt / 6.0
-    new = [s + c * (a + 2.0 * (b + cc) + d) for s, a, b, cc, d in zip(state, k1, k2, k3, k4)]
-    qw, qx, qy, qz = new[6:10]
+    # s + c (k1 + 2 (k2 + k3) + k4) per element, written out (a comprehension costs twice the bytecode)
+    s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = state
+    a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12 = k1
+    b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12 = k2
+    c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12 = k3
+    d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12 = k4
+    qw = s6 + c * (a6 + 2.0 * (b6 + c6) + d6)
+    qx = s7 + c * (a7 + 2.0 * (b7 + c7) + d7)
+    qy = s8 + c * (a8 + 2.0 * (b8 + c8) + d8)
+    qz = s9 + c * (a9 + 2.0 * (b9 + c9) + d9)
     n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    new[6], new[7], new[8], new[9] = qw / n, qx / n, qy / n, qz / n
-    return new
+    return [s0 + c * (a0 + 2.0 * (b0 + c0) + d0), s1 + c * (a1 + 2.0 * (b1 + c1) + d1),
+            s2 + c * (a2 + 2.0 * (b2 + c2) + d2), s3 + c * (a3 + 2.0 * (b3 + c3) + d3),
+            s4 + c * (a4 + 2.0 * (b4 + c4) + d4), s5 + c * (a5 + 2.0 * (b5 + c5) + d5),
+            qw / n, qx / n, qy / n, qz / n,
+            s10 + c * (a10 + 2.0 * (b10 + c10) + d10), s11 + c * (a11 + 2.0 * (b11 + c11) + d11),
+            s12 + c * (a12 + 2.0 * (b12 + c12) + d12)]
