@@ -59,6 +59,20 @@ MSG_INTERVALS_US = {mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 20000,
                     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 100000}
 
 
+def armed_home(gcs, t_arm: float, timeout: float, alive):
+    """The HOME_POSITION PX4 set at arming: asked for (MAV_CMD_REQUEST_MESSAGE) until one stamped
+    at or after ``t_arm`` (PX4's boot time, s) arrives."""
+    deadline = time.monotonic() + timeout
+    while True:
+        gcs.latest.pop("HOME_POSITION", None)
+        gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION, timeout=1.0)
+        home = gcs.wait(lambda: gcs.latest.get("HOME_POSITION"), 2.0, "the home at arming", alive)
+        if home.time_usec * 1e-6 >= t_arm - 0.5:
+            return home
+        if time.monotonic() > deadline:
+            raise ToolError(f"PX4 sent no home position set at its arming (t = {t_arm:.2f} s) in {timeout:g} s")
+
+
 def takeoff_report(latest: dict, home, target_alt: float) -> str:
     """Where PX4 is and aims (local z, its setpoint, the global altitudes) against the home the
     takeoff was commanded from: what a takeoff that stopped short was told and did."""
@@ -351,6 +365,11 @@ def fly(args) -> int:
                 gcs.pump(0.05)
         t_arm = gcs.px4_time()
         say(f"armed (try {tries}) at PX4 t = {t_arm:.2f} s")
+        # PX4 sets its home again at arming (COM_HOME_EN), where its estimate has the vehicle now:
+        # the takeoff is commanded from that home and checked against its local z.  The home of
+        # boot can sit a metre off in local z (seen in real time: 0.00 at boot, 1.18 at arming).
+        home = armed_home(gcs, t_arm, args.boot_timeout, alive)
+        say(f"home at arming {home.altitude * 1e-3:.2f} m AMSL, local z {home.z:.2f}")
         target_alt = home.altitude * 1e-3 + args.alt
         r = gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, NAN, 0.0, 0.0, NAN, NAN, NAN, target_alt)
         if r != mavlink.MAV_RESULT_ACCEPTED:
