@@ -134,3 +134,31 @@ def test_a_ground_start_freezes_adaptation_until_takeoff_over_mavlink(tmp_path):
     with open(log / "controller.csv", newline="") as f:
         rows = [(r["mode"], float(r["w_norm"])) for r in csv.DictReader(f)]
     _assert_frozen_until_takeoff(rows)
+
+
+def test_the_estimators_filter_step_runs_after_the_command(monkeypatch):
+    """On the raw sensors the flight loop sends each sample's command before that sample's filter
+    step runs (Estimator.predict(defer_filter=True), then state_source.after_command()): every
+    filter step of an aligned flight comes right after the command of its own sample."""
+    from flightctl.estimation.estimator import Estimator
+    events = []
+    filter_step, send_command = Estimator._filter_step, InProcessVehicle.send_command
+
+    def recorded_filter_step(self):
+        events.append(("filter", self._t_imu))
+        return filter_step(self)
+
+    def recorded_send_command(self, time_usec, commands, armed):
+        events.append(("command", time_usec))
+        return send_command(self, time_usec, commands, armed)
+
+    monkeypatch.setattr(Estimator, "_filter_step", recorded_filter_step)
+    monkeypatch.setattr(InProcessVehicle, "send_command", recorded_send_command)
+    ctrl, sim = _params("default")
+    sim["SIM_RAW_EN"] = 1
+    result = run_flight(ctrl, sim, PaperTrajectory(), control_rate_hz=RATE_HZ, start="ground", duration=8.0)
+    assert result.loop_summary["state_source"] == "ekf"
+    steps = [i for i, (kind, _) in enumerate(events) if kind == "filter"]
+    assert len(steps) > 500  # aligned and flying on its estimate
+    after_own_command = sum(events[i - 1] == ("command", events[i][1]) for i in steps)
+    assert after_own_command == len(steps)
