@@ -62,15 +62,19 @@ MSG_INTERVALS_US = {mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 20000,
 def armed_home(gcs, t_arm: float, timeout: float, alive):
     """The HOME_POSITION PX4 set at arming: asked for (MAV_CMD_REQUEST_MESSAGE) until one stamped
     at or after ``t_arm`` (PX4's boot time, s) arrives."""
+    def fresh():
+        home = gcs.latest.get("HOME_POSITION")
+        return home if home is not None and home.time_usec * 1e-6 >= t_arm - 0.5 else None
+
     deadline = time.monotonic() + timeout
-    while True:
-        gcs.latest.pop("HOME_POSITION", None)
-        gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION, timeout=1.0)
-        home = gcs.wait(lambda: gcs.latest.get("HOME_POSITION"), 2.0, "the home at arming", alive)
-        if home.time_usec * 1e-6 >= t_arm - 0.5:
-            return home
+    while not fresh():
         if time.monotonic() > deadline:
             raise ToolError(f"PX4 sent no home position set at its arming (t = {t_arm:.2f} s) in {timeout:g} s")
+        gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION, timeout=1.0)
+        problem = alive()
+        if problem:
+            raise ToolError(f"{problem} while waiting for the home at arming")
+    return fresh()
 
 
 def takeoff_report(latest: dict, home, target_alt: float) -> str:
