@@ -136,6 +136,11 @@ class MotorCurve:
         if self.kind != "quadratic":
             return [self.command(t) for t in thrusts_n]
         t_max = self.thrust_max
+        if len(thrusts_n) == 4:  # the common case: four thrusts inside (0, T_max), unrolled
+            t0, t1, t2, t3 = thrusts_n
+            if 0.0 < t0 < t_max and 0.0 < t1 < t_max and 0.0 < t2 < t_max and 0.0 < t3 < t_max:
+                sqrt = math.sqrt  # rotor_command's last line, bit for bit
+                return [sqrt(t0 / t_max), sqrt(t1 / t_max), sqrt(t2 / t_max), sqrt(t3 / t_max)]
         return [rotor_command(t, t_max) for t in thrusts_n]
 
     def thrust(self, command: float) -> float:

@@ -38,7 +38,7 @@ class SampleGuard:
     def __init__(self, params):
         self.params = params
         self.rejected = {reason: 0 for reason in REASONS}
-        self._last = None  # (time_usec, position, velocity) of the last accepted sample
+        self._last = None  # (time_usec, x, y, z, vx, vy, vz) of the last accepted sample
 
     def reset(self) -> None:
         """Forget the previous sample (after a state loss the next one starts afresh)."""
@@ -75,15 +75,18 @@ class SampleGuard:
                 return self._refuse("position_range")
             return self._refuse("velocity_range")
         last = self._last
-        if last is not None:
-            t_last, p_last, v_last = last
-            gap_s = max(sample.time_usec - t_last, 0) * 1e-6
-            allowed = p["FS_POS_JUMP"] + math.hypot(*v_last) * gap_s
-            if math.dist(position, p_last) > allowed:
+        if last is not None:  # the jump beyond what the last velocity explains, in squares
+            t_last, lx, ly, lz, lvx, lvy, lvz = last
+            gap_s = sample.time_usec - t_last
+            gap_s = gap_s * 1e-6 if gap_s > 0 else 0.0
+            allowed = p["FS_POS_JUMP"] + math.sqrt(lvx * lvx + lvy * lvy + lvz * lvz) * gap_s
+            dx, dy, dz = px - lx, py - ly, pz - lz
+            if dx * dx + dy * dy + dz * dz > allowed * allowed:
                 return self._refuse("position_jump")
         if n2 != 1.0:
             m.quaternion = (qw / qn, qx / qn, qy / qn, qz / qn)
-        self._last = (sample.time_usec, position, velocity)
+        m.checked = True  # the controller's own validity check (control.types) is this one's first part
+        self._last = (sample.time_usec, px, py, pz, vx, vy, vz)
         return ""
 
     def _refuse(self, reason: str) -> str:

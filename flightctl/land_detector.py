@@ -75,6 +75,7 @@ class LandDetector:
         self.rot_max = math.radians(float(params["LNDMC_ROT_MAX"]))
         self.trig_time = float(params["LNDMC_TRIG_TIME"])
         self.motor = motor_curve_from_params(params)
+        self.total_thrust = self.motor.total_thrust  # N: the rotors' commanded thrust (flightctl.geometry)
         hover_total = float(params["VEH_MASS"]) * GRAVITY_MPS2
         self.low_thrust = float(params["LND_LOW_THR"]) * hover_total   # N, total
         self.min_thrust = float(params["LND_MIN_THR"]) * hover_total
@@ -89,10 +90,6 @@ class LandDetector:
         self._landed = _Hysteresis(landed, delay)
         self._hysteresis = (self._contact, self._maybe, self._landed)
         self.state = LandState(landed, landed, landed)
-
-    def total_thrust(self, rotor_commands) -> float:
-        """N: the rotors' commanded thrust (the motor curve of flightctl.geometry)."""
-        return self.motor.total_thrust(rotor_commands)
 
     def update(self, t: float, armed: bool, measurement, thrust_n: float, reference_climb_mps: float) -> LandState:
         """One step at time ``t`` (s): the estimate (NWU velocity, FLU rates), the total thrust

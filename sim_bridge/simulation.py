@@ -163,8 +163,7 @@ class Simulation:
             self.estimator.advance(self._true_measurement())
 
     def _true_measurement(self):
-        plant = self.plant
-        return plant.position, plant.velocity, plant.quaternion, plant.rates
+        return self.plant.kinematics()
 
     def measure(self):
         """What the vehicle's sensors report: (position, velocity, quaternion, rates), NWU/FLU."""

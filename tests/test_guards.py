@@ -229,6 +229,26 @@ def test_sample_guard_reasons_normalisation_jump_allowance_and_reset():
     assert guard.rejected["position_jump"] == 1 and moving.rejected["position_jump"] == 1
 
 
+def test_the_guard_marks_what_it_accepts_and_a_controller_checks_every_other_measurement():
+    """A sample the guard accepts is marked checked (the controller's own validity rule is the
+    guard's first part, so the controller need not repeat it); a rejected or a hand-built
+    measurement is not, and the controller refuses a bad one itself."""
+    params = default_params().as_dict()
+    guard = SampleGuard(params)
+    good, bad = sample(q=(1.004, 0.0, 0.0, 0.0)), sample(q=(1.05, 0.0, 0.0, 0.0), t_us=1000)
+    assert not good.measurement.checked
+    assert guard.check(good) == "" and good.measurement.checked
+    assert guard.check(bad) == "quaternion" and not bad.measurement.checked
+    assert good.measurement == sample().measurement  # the mark is not part of the value
+    ctrl = QuadController(params)
+    reference = Hover((0.0, 0.0, 1.0)).sample(0.0)
+    ctrl.step(good.measurement, reference, 0.004)
+    nan = sample(position=(0.0, math.nan, 1.0)).measurement
+    ctrl.step(nan, reference, 0.004)
+    ctrl.step(bad.measurement, reference, 0.004)
+    assert ctrl.status().rejected_measurements == 2
+
+
 def test_commands_are_always_finite_and_in_range():
     assert safe_commands([math.nan, 1.5, -0.2, 0.5]) == ([0.0, 1.0, 0.0, 0.5], True)
     assert safe_commands([0.0, 1.0, 0.25, 0.75]) == ([0.0, 1.0, 0.25, 0.75], False)

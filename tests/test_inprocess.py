@@ -142,18 +142,18 @@ def test_the_estimators_filter_step_runs_after_the_command(monkeypatch):
     filter step of an aligned flight comes right after the command of its own sample."""
     from flightctl.estimation.estimator import Estimator
     events = []
-    filter_step, send_command = Estimator._filter_step, InProcessVehicle.send_command
+    filter_step, send_step = Estimator._filter_step, InProcessVehicle.send_step
 
     def recorded_filter_step(self):
         events.append(("filter", self._t_imu))
         return filter_step(self)
 
-    def recorded_send_command(self, time_usec, commands, armed):
-        events.append(("command", time_usec))
-        return send_command(self, time_usec, commands, armed)
+    def recorded_send_step(self, time_usec, reference, commands, armed, scored=True):
+        events.append(("command", time_usec))  # every command goes out here (send_command too)
+        return send_step(self, time_usec, reference, commands, armed, scored)
 
     monkeypatch.setattr(Estimator, "_filter_step", recorded_filter_step)
-    monkeypatch.setattr(InProcessVehicle, "send_command", recorded_send_command)
+    monkeypatch.setattr(InProcessVehicle, "send_step", recorded_send_step)
     ctrl, sim = _params("default")
     sim["SIM_RAW_EN"] = 1
     result = run_flight(ctrl, sim, PaperTrajectory(), control_rate_hz=RATE_HZ, start="ground", duration=8.0)

@@ -101,6 +101,7 @@ def test_quaternion_norm_stays_one_while_tumbling():
     angles_moved = 2.0 * math.acos(min(1.0, abs(sum(a * b for a, b in zip(q0, plant.quaternion)))))
     assert angles_moved > 0.5  # it really tumbled
     assert all(math.isfinite(v) for v in plant.state)
+    assert plant.kinematics() == (plant.position, plant.velocity, plant.quaternion, plant.rates)
 
 
 def test_torque_free_rotation_conserves_angular_momentum_and_energy():

@@ -125,7 +125,7 @@ class CompositeLearningNdo:
         self.eta = [0.0] * n
         self.u_prev = list(u_prev) if u_prev is not None else list(self.model.trim_input())
         self._initialised = xi is not None
-        self._finite = True
+        self.finite = True
 
     def step(self, xi, xi_dot, xi_des, xi_dot_des, xi_ddot_des, dt: float,
              freeze: bool = False) -> list[float]:
@@ -210,7 +210,7 @@ class CompositeLearningNdo:
         # every state finite (state_is_finite), from sums at hand: v (eq 25) holds this step's
         # Delta_hat = W^T mu (mu > 0: finite exactly when W is) and D_hat (eta, the observer);
         # then the states as updated, and the weights' norm when they were updated
-        self._finite = math.isfinite(sum(v) + sum(xi_hat) + sum(xi_hat_dot) + sum(e_d_int) + sum(self.eta)
+        self.finite = math.isfinite(sum(v) + sum(xi_hat) + sum(xi_hat_dot) + sum(e_d_int) + sum(self.eta)
                                      + sum(self.error_integral) + norm)
 
         st = self.status
@@ -225,8 +225,8 @@ class CompositeLearningNdo:
         return math.sqrt(float(flat.dot(flat)))
 
     def state_is_finite(self) -> bool:
-        """Every state a finite number, as the last step found them (a NaN or an inf anywhere
-        makes a sum non-finite; computed in :meth:`step` from what it sums anyway, so the check
-        costs nothing per step).  A state changed from outside between steps shows in the next
-        step's eq 25 (every state reaches it), which then reports it."""
-        return self._finite
+        """:attr:`finite`: every state a finite number, as the last step found them (a NaN or an
+        inf anywhere makes a sum non-finite; computed in :meth:`step` from what it sums anyway,
+        so the check costs nothing per step).  A state changed from outside between steps shows
+        in the next step's eq 25 (every state reaches it), which then reports it."""
+        return self.finite

@@ -260,8 +260,8 @@ class Px4CascadedPid:
              freeze: bool = False) -> ControlOutput:
         """One step toward ``reference``; ``freeze`` stops both integrators for this step (the
         flight loop sets it on the ground, as PX4 stops them while landed)."""
-        if not measurement_is_valid(measurement, self._q_tol):
-            return self._hold(reference)
+        if not (measurement.checked or measurement_is_valid(measurement, self._q_tol)):
+            return self._hold(reference)  # (checked: the loop's guard applied this rule)
         g = self.gains
         m = self.mass
         px, py, pz = measurement.position

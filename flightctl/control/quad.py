@@ -161,8 +161,10 @@ class QuadController:
                                 self._trn_updates, self.rejected_measurements)
 
     def state_is_finite(self) -> bool:
-        """Every state of both NN + DO instances and of the command filter a finite number."""
-        return self.inner.state_is_finite() and self.trans.state_is_finite() and self.command_filter.is_finite()
+        """Every state of both NN + DO instances and of the command filter a finite number (the
+        translational ones while they fly: switched on, they start afresh, _reset_translational)."""
+        return self.inner.finite and (not self.translational
+                                      or (self.trans.finite and self.command_filter.is_finite()))
 
     def _continuous_yaw(self, psi: float) -> float:
         """Unwrap the measured yaw so the error never sees the +-pi seam."""
@@ -183,8 +185,8 @@ class QuadController:
         """One control step toward ``reference``.  ``freeze`` holds the adaptation of both loops
         for this step (the flight loop sets it while the vehicle is on the ground), as rotor
         saturation does (NDO_SAT_FRZ, TRN_SAT_FRZ)."""
-        if not measurement_is_valid(measurement, self._q_tol):
-            return self._hold(reference)  # never let a bad sample into the estimator
+        if not (measurement.checked or measurement_is_valid(measurement, self._q_tol)):
+            return self._hold(reference)  # a bad sample changes nothing (checked: the guard applied this rule)
         xi, xi_dot = self.xi_of(measurement)
         psi = self._continuous_yaw(xi[3])
         xi = (xi[0], xi[1], xi[2], psi)

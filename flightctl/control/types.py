@@ -9,7 +9,7 @@ parts, only :meth:`Controller.status`.  These are values: no behaviour, no I/O, 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping, Optional, Protocol
 
 Vec3 = tuple[float, float, float]
@@ -25,6 +25,10 @@ class Measurement:
     velocity: Vec3                                  # m/s, NWU
     quaternion: tuple[float, float, float, float]  # body FLU -> NWU, scalar first
     rates: Vec3                                     # rad/s, body FLU
+    # set by the flight loop's guard (flightctl.guards.SampleGuard) when it accepted this sample:
+    # the validity rule below held (and the quaternion was normalised), so a controller need not
+    # apply it again; a measurement built anywhere else starts unchecked
+    checked: bool = field(default=False, compare=False, repr=False)
 
 
 @dataclass(slots=True)

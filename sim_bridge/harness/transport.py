@@ -79,7 +79,7 @@ class InProcessVehicle:
 
     # --- clocks ---------------------------------------------------------------------------------
     def clock(self) -> float:
-        return self.sim.time
+        return self.sim.plant.time  # Simulation.time, without its property's call
 
     now_ns = staticmethod(time.monotonic_ns)
 
@@ -144,19 +144,22 @@ class InProcessVehicle:
             if self._delivered == self.k:
                 return ()
             self._delivered = self.k
-            t_ns = time.monotonic_ns()
-            return [(item, t_ns) for item in sample]
+            return [(item, 0) for item in sample]
         if last_time_usec is not None and sample.time_usec <= last_time_usec:
             return ()  # answered already (the loop sends one answer per sample)
-        return ((sample, time.monotonic_ns()),)
+        # received at 0 ns: the flight loop does not time a synchronous transport (no latency
+        # to measure in process), so no clock is read per sample
+        return ((sample, 0),)
 
     # --- commands -------------------------------------------------------------------------------
-    def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
-        self.send_command(time_usec, commands, armed)
-
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
-        """Taken when it answers the current sample (as the lockstep endpoint takes it), else
-        counted stale; float32 and decoded exactly as HIL_ACTUATOR_CONTROLS."""
+        self.send_step(time_usec, None, commands, armed)
+
+    def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
+        """The commands are taken when they answer the current sample (as the lockstep endpoint
+        takes them), else counted stale; float32 and decoded exactly as HIL_ACTUATOR_CONTROLS.
+        The reference and ``scored`` are what the endpoint's summary reads; the runner scores
+        here itself (sim_bridge.harness.runner)."""
         sample = self._sample
         if self._pending is not None or sample is None or time_usec != self._sample_us:
             self.stale_commands += 1

@@ -170,6 +170,11 @@ class Plant:
     def rates(self) -> Vec3:
         return tuple(self.state[10:13])
 
+    def kinematics(self):
+        """(position, velocity, quaternion, rates) at once: the four properties above in one call."""
+        s = self.state
+        return tuple(s[0:3]), tuple(s[3:6]), tuple(s[6:10]), tuple(s[10:13])
+
     def specific_force_body(self, wind_world: Vec3 = (0.0, 0.0, 0.0)) -> Vec3:
         """What an accelerometer reads, body FLU (m/s^2): (a - g) rotated into the body."""
         if self.on_ground:
