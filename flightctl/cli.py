@@ -34,6 +34,7 @@ from pathlib import Path
 from flightctl import cli_args
 from flightctl.state_source import SOURCES
 from flightctl.cli_args import UsageError
+from flightctl.cpu_affinity import check_cpus, pin_to_cpus
 from flightctl.geometry import FRAMES, MOT_FRAMES
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
@@ -253,6 +254,7 @@ def prepare_flight(args):
             raise UsageError(f"--mission {args.mission}: {exc}") from None
     if args.duration is not None:
         mission = Truncated(mission, args.duration)
+    check_cpus(int(params["LOOP_CPU_MASK"]), "LOOP_CPU_MASK")  # pinned in fly(), after a bundled simulator started
     rate = args.rate or (LOCKSTEP_RATE_HZ if args.lockstep else float(params["LOOP_RATE_HZ"]))
     try:  # the rate flown is the rate the controller is told, and the one a ground station reads
         params.set("LOOP_RATE_HZ", rate)
@@ -289,6 +291,7 @@ def fly(args) -> int:
         print("flightctl: flying on the simulator's ground truth (EST_SOURCE truth): for diagnosis only,"
               " no real vehicle has it", file=sys.stderr)
     sim = BundledSim(args, rate, source) if args.with_sim else None
+    pin_to_cpus(int(params["LOOP_CPU_MASK"]), "LOOP_CPU_MASK")  # after the simulator started: it pins itself
     # the controller's imports (numpy, scipy) after the simulator started: both start up at once
     from flightctl.loop import FlightLoop, LoopOptions
     from flightctl.vehicle_io import MavlinkVehicle

@@ -169,6 +169,10 @@ DECLARATIONS: tuple[Param, ...] = tuple([
           " next sample is due (the last one's receipt plus 1 / rate) to this long after; that gains"
           " little, since what a sleep costs is the cache it loses, not the wake-up.  CPU: up to"
           " 2 x LOOP_SPIN_US per sample."),
+    _int("LOOP_CPU_MASK", 0, 0, 2 ** 24 - 1, "bitmask", "CPUs the flight loop runs on (bit i: CPU i); 0 any",
+         "flightctl pins itself there at start, after starting a bundled sim_bridge (which pins itself"
+         " with SIM_CPU_MASK).  Real time on a 2-core VM, with the simulator on the other CPU: the"
+         " 250 Hz latency about a third lower (README \"Loop timing\").", reboot=True),
     # --- FS: failsafes, input guards and arming checks (README "Failsafes") -------------------
     _real("FS_STATE_T", 1.0, 0.05, 30.0, "s", "No state sample for this long (wall clock): state-loss failsafe",
           "Wall clock in every mode: in lockstep the simulated clock stops with the stream, so it cannot"

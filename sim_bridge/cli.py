@@ -22,6 +22,7 @@ import time
 from types import SimpleNamespace
 
 from flightctl import cli_args
+from flightctl.cpu_affinity import pin_to_cpus
 from flightctl.frames import PX4_SITL_HOME, Home
 from flightctl.link import LinkError, MavLink
 from flightctl.signing import load_signing_key
@@ -258,6 +259,7 @@ def main(argv=None) -> int:
         else:
             first = PaperTrajectory().sample(0.0)
         sim = Simulation(params, initial_state(start, first))
+        pin_to_cpus(int(params["SIM_CPU_MASK"]), "SIM_CPU_MASK")
     except (ParamError, ValueError, LinkError, CliError, OSError) as exc:
         say(f"error: {exc}")
         return 2

@@ -111,6 +111,9 @@ DECLARATIONS: tuple[Param, ...] = (
     _int("SIM_SEED", 0, 0, 1000000, "-", "Seed of every random process of the simulator"),
     # rates
     _real("SIM_RATE_HZ", 1000.0, 100.0, 10000.0, "Hz", "Physics rate (fixed-step RK4)", reboot=True),
+    _int("SIM_CPU_MASK", 0, 0, 2 ** 24 - 1, "bitmask", "CPUs the simulator runs on (bit i: CPU i); 0 any",
+         "sim_bridge pins itself there at start (flightctl has LOOP_CPU_MASK): real time on a small"
+         " machine, the two apart.", reboot=True),
     _real("SIM_SPIN_US", 300.0, 0.0, 5000.0, "us",
           "Busy-wait window after each sample sent and before each real-time tick; 0 sleeps",
           "The awaited command is read the moment it arrives (lockstep 1.5-1.7 times faster with"

@@ -138,3 +138,29 @@ def test_the_loop_sleeps_until_the_spin_window_of_the_next_sample_and_polls_thro
     assert loop._wait_plan(10.001, 0.05) == (0.05, 0.0)  # past it (a late or lost sample): sleep
     loop.params["LOOP_SPIN_US"] = 0.0
     assert loop._wait_plan(9.9998, 0.05) == (0.05, 0.0)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this system")
+def test_a_cpu_mask_pins_the_process_and_a_cpu_it_cannot_use_is_refused_by_name():
+    """flightctl.cpu_affinity (LOOP_CPU_MASK, SIM_CPU_MASK): a process pinned by mask 1 runs on CPU 0
+    only, even one started on another CPU; mask 0 changes nothing; a CPU it cannot use is a
+    ValueError naming the parameter, and the process's CPUs stay as they were."""
+    from flightctl.cpu_affinity import check_cpus, cpus_of, pin_to_cpus
+    assert cpus_of(0) == set() and cpus_of(1) == {0} and cpus_of(0b1010) == {1, 3}
+    code = ("import os; from flightctl.cpu_affinity import pin_to_cpus; before = os.sched_getaffinity(0); "
+            "pin_to_cpus(0, 'LOOP_CPU_MASK'); assert os.sched_getaffinity(0) == before; "
+            "pin_to_cpus(1, 'LOOP_CPU_MASK'); print(sorted(os.sched_getaffinity(0)))")
+    last = max(os.sched_getaffinity(0))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                          preexec_fn=lambda: os.sched_setaffinity(0, {last}))  # started elsewhere
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[0]"
+    if os.cpu_count() > 23:
+        pytest.skip("a machine with 24 CPUs or more: no CPU of a mask is beyond it")
+    before = os.sched_getaffinity(0)
+    beyond = 1 << 23  # CPU 23: more than this machine has
+    with pytest.raises(ValueError, match=r"^SIM_CPU_MASK 8388608 \(CPU 23\): not CPUs this process may use"):
+        check_cpus(beyond, "SIM_CPU_MASK")
+    with pytest.raises(ValueError, match=r"^LOOP_CPU_MASK 8388608 "):
+        pin_to_cpus(beyond, "LOOP_CPU_MASK")
+    assert os.sched_getaffinity(0) == before
