@@ -291,7 +291,13 @@ def fly(args) -> int:
         print("flightctl: flying on the simulator's ground truth (EST_SOURCE truth): for diagnosis only,"
               " no real vehicle has it", file=sys.stderr)
     sim = BundledSim(args, rate, source) if args.with_sim else None
-    pin_to_cpus(int(params["LOOP_CPU_MASK"]), "LOOP_CPU_MASK")  # after the simulator started: it pins itself
+    try:  # after the simulator started: it pins itself (checked in prepare_flight already)
+        pin_to_cpus(int(params["LOOP_CPU_MASK"]), "LOOP_CPU_MASK")
+    except ValueError as exc:  # the CPUs went away since the check
+        print(f"flightctl: {exc}", file=sys.stderr)
+        if sim is not None:
+            _stop(sim.proc, 0.0)
+        return 2
     # the controller's imports (numpy, scipy) after the simulator started: both start up at once
     from flightctl.loop import FlightLoop, LoopOptions
     from flightctl.vehicle_io import MavlinkVehicle
