@@ -27,7 +27,8 @@ class Measurement:
     rates: Vec3                                     # rad/s, body FLU
     # set by the flight loop's guard (flightctl.guards.SampleGuard) when it accepted this sample:
     # the validity rule below held (and the quaternion was normalised), so a controller need not
-    # apply it again; a measurement built anywhere else starts unchecked
+    # apply it again.  A measurement built anywhere else starts unchecked; one whose fields are
+    # replaced after the check is built anew (the loop never changes an accepted one)
     checked: bool = field(default=False, compare=False, repr=False)
 
 
