@@ -19,7 +19,10 @@ the height, --hold seconds): p95 of the horizontal and vertical position error i
 own local frame (the truth moved by the estimator's origin), of the tilt error (the angle between
 the body z axes) and of the heading error.  Latency: sim_bridge's round trip, from a sensor sample
 sent to the rotor command that answers it (wall clock, p50 / p99), which is what the estimate
-and the controller cost together.
+and the controller cost together.  flightctl's is taken from the same flight flown a second time
+without its CSV log (lockstep makes it the same flight, to the digit: checked), because the log is
+written in the flight loop's thread, where PX4 writes its ULog from a thread of its own; the
+logged flight's round trip is in the JSON too.
 
 PX4 needs a network namespace with only loopback (``--isolate``, as tools/px4_sitl.py; on by
 default here).  Writes a Markdown table (stdout and DIR/ekf2_compare.md) and DIR/ekf2_compare.json.
@@ -98,9 +101,27 @@ def fly_flightctl(args, seed: int, out: Path) -> dict:
     cols = ("est_err_h", "est_err_v", "est_err_tilt_deg", "est_err_heading_deg")
     e = {k: percentile([float(r[c]) for r in hold], 0.95) for k, c in zip(KEYS, cols)}
     sim = json.loads(sim_summary.read_text()) if sim_summary.exists() else {}
-    rt = sim.get("roundtrip_us") or {}
+    logged_rt = sim.get("roundtrip_us") or {}
     s = json.loads(summary.read_text())
+    # the same flight again without the CSV log, for the latency (module docstring)
+    unlogged, unlogged_sim = work / "summary_unlogged.json", work / "sim_summary_unlogged.json"
+    unlogged.unlink(missing_ok=True)
+    unlogged_sim.unlink(missing_ok=True)
+    at = cmd.index("--log")
+    again = [*cmd[:at], *cmd[at + 2:]]
+    again[again.index(str(summary))] = str(unlogged)
+    again[again.index(str(sim_summary))] = str(unlogged_sim)
+    proc = subprocess.run(again, cwd=ROOT, capture_output=True, text=True, timeout=args.timeout)
+    if not unlogged.exists() or not unlogged_sim.exists():
+        raise RuntimeError(f"flightctl flight of seed {seed} without its log failed (exit {proc.returncode}): "
+                           f"{proc.stderr.strip().splitlines()[-1:]}")
+    u = json.loads(unlogged.read_text())
+    if u.get("rmse_position") != s.get("rmse_position"):
+        raise RuntimeError(f"seed {seed}: the flight without its log is not the same flight (RMSE "
+                           f"{u.get('rmse_position')} against {s.get('rmse_position')})")
+    rt = json.loads(unlogged_sim.read_text()).get("roundtrip_us") or {}
     return {**e, "samples": len(hold), "roundtrip_p50_us": rt.get("p50"), "roundtrip_p99_us": rt.get("p99"),
+            "roundtrip_logged_p50_us": logged_rt.get("p50"), "roundtrip_logged_p99_us": logged_rt.get("p99"),
             "rmse_position_true": s.get("rmse_position"), "end": s.get("end")}
 
 
@@ -139,7 +160,8 @@ def main(argv=None) -> int:
         print(f"ekf2_compare.py: {exc}", file=sys.stderr)
         return 3
     lines = [f"Estimation error against sim_bridge's truth over a {args.hold:g} s hold at {args.alt:g} m "
-             "(iris, raw sensors, lockstep 250 Hz), p95; round trip sample -> command (wall clock):", "",
+             "(iris, raw sensors, lockstep 250 Hz), p95; round trip sample -> command (wall clock;"
+             " flightctl's from the same flight without its CSV log):", "",
              "| estimator | seed | horizontal [m] | vertical [m] | tilt [deg] | heading [deg] | round trip p50 / p99 [us] | samples |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, label in (("px4", "PX4 EKF2"), ("flightctl", "flightctl")):
