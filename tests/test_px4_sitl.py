@@ -64,3 +64,41 @@ def test_ekf2_compare_never_reads_an_earlier_runs_results(tmp_path, monkeypatch)
     with pytest.raises(RuntimeError, match="PX4 flight of seed 1 failed"):
         ekf2_compare.fly_px4(args, 1, tmp_path)
     assert seen == [False, False]  # flightctl got an empty --log directory to write
+
+
+def test_ekf2_compare_takes_flightctls_latency_from_the_same_flight_without_its_log(tmp_path, monkeypatch):
+    """tools/ekf2_compare.py flies flightctl twice: with --log (the estimate over the hold) and
+    without it (the round trip); the second must be the same flight (its RMSE to the digit), and
+    the table's round trip is the unlogged one's, the logged one kept beside it."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import ekf2_compare
+    calls = []
+
+    def fake_run(cmd, rmse_again, **kwargs):
+        calls.append(cmd)
+        logged = "--log" in cmd
+        summary = Path(cmd[cmd.index("--summary-json") + 1])
+        sim_summary = Path(cmd[len(cmd) - 1 - cmd[::-1].index("--summary-json") + 1])
+        if logged:
+            log = Path(cmd[cmd.index("--log") + 1])
+            log.mkdir(parents=True)
+            rows = ["t,mode,est_err_h,est_err_v,est_err_tilt_deg,est_err_heading_deg"]
+            rows += [f"{0.1 * k:.1f},{'mission' if k else 'takeoff'},0.01,0.02,0.5,1.0" for k in range(40)]
+            (log / "controller.csv").write_text("\n".join(rows) + "\n")
+        summary.write_text(json.dumps({"rmse_position": 0.05 if logged else rmse_again, "end": "completed"}))
+        sim_summary.write_text(json.dumps({"roundtrip_us": {"p50": 300.0 if logged else 200.0,
+                                                            "p99": 700.0 if logged else 400.0}}))
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    args = ekf2_compare.argparse.Namespace(px4="/nonexistent", hold=1.0, alt=2.5, no_isolate=True, timeout=10)
+    monkeypatch.setattr(ekf2_compare.subprocess, "run", lambda cmd, **kw: fake_run(cmd, 0.05, **kw))
+    r = ekf2_compare.fly_flightctl(args, 1, tmp_path / "same")
+    assert len(calls) == 2 and "--log" in calls[0] and "--log" not in calls[1]
+    at = calls[0].index("--log")
+    expected = [a.replace("summary.json", "summary_unlogged.json") for a in calls[0][:at] + calls[0][at + 2:]]
+    assert calls[1] == expected  # the same command, without the log, into summaries of its own
+    assert (r["roundtrip_p50_us"], r["roundtrip_p99_us"]) == (200.0, 400.0)
+    assert (r["roundtrip_logged_p50_us"], r["roundtrip_logged_p99_us"]) == (300.0, 700.0)
+    monkeypatch.setattr(ekf2_compare.subprocess, "run", lambda cmd, **kw: fake_run(cmd, 0.0500001, **kw))
+    with pytest.raises(RuntimeError, match="not the same flight"):
+        ekf2_compare.fly_flightctl(args, 1, tmp_path / "other")
