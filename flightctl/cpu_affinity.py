@@ -19,27 +19,29 @@ def cpus_of(mask: int) -> set[int]:
     return {i for i in range(MASK_BITS) if (int(mask) >> i) & 1}
 
 
-def check_cpus(mask: int, name: str) -> None:
-    """ValueError naming ``name`` when this process cannot be pinned to ``mask``'s CPUs (0:
-    nothing to check): tried, and the process's CPUs put back as they were."""
+def pin_to_cpus(mask: int, name: str) -> None:
+    """Run this process on ``mask``'s CPUs only (nothing for 0); ValueError naming ``name`` when
+    it cannot (the process's CPUs then unchanged)."""
     cpus = cpus_of(mask)
     if not cpus:
         return
     if not hasattr(os, "sched_setaffinity"):
         raise ValueError(f"{name} {mask}: this system cannot pin a process to a CPU (use 0)")
-    before = os.sched_getaffinity(0)
     try:
         os.sched_setaffinity(0, cpus)
     except OSError:
         raise ValueError(f"{name} {mask} (CPU {', '.join(map(str, sorted(cpus)))}): not CPUs this process"
                          f" may use ({os.cpu_count()} CPUs, numbered from 0; 0: any)") from None
+
+
+def check_cpus(mask: int, name: str) -> None:
+    """:func:`pin_to_cpus` tried and undone: ValueError naming ``name`` when this process cannot
+    be pinned to ``mask``'s CPUs, the process's CPUs as they were either way."""
+    if not cpus_of(mask) or not hasattr(os, "sched_getaffinity"):
+        pin_to_cpus(mask, name)  # nothing to pin, or the error of a system without affinity
+        return
+    before = os.sched_getaffinity(0)
+    try:
+        pin_to_cpus(mask, name)
     finally:
         os.sched_setaffinity(0, before)
-
-
-def pin_to_cpus(mask: int, name: str) -> None:
-    """Run this process on ``mask``'s CPUs only (nothing for 0); ValueError as :func:`check_cpus`."""
-    if not cpus_of(mask):
-        return
-    check_cpus(mask, name)
-    os.sched_setaffinity(0, cpus_of(mask))

@@ -51,12 +51,11 @@ class SampleGuard:
         """'' and the sample accepted (quaternion normalised in place), or the reason it is not."""
         m = sample.measurement
         p = self.params
-        position, velocity = m.position, m.velocity
         gyro_max = p["FS_GYRO_MAX"]
         try:  # the common case first: every range holds (a NaN fails each comparison)
             wx, wy, wz = m.rates
-            px, py, pz = position
-            vx, vy, vz = velocity
+            px, py, pz = m.position
+            vx, vy, vz = m.velocity
             qw, qx, qy, qz = m.quaternion
             n2 = qw * qw + qx * qx + qy * qy + qz * qz
             qn = math.sqrt(n2)

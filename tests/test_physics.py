@@ -398,6 +398,20 @@ def test_plant_and_controller_share_the_motor_curve():
     assert rotor_command(2.0 * t_max, t_max) == 1.0 and rotor_command(float("inf"), t_max) == 1.0
 
 
+def test_the_motor_curves_four_rotor_path_is_rotor_command_bit_for_bit():
+    """MotorCurve.commands maps four thrusts inside (0, T_max) on a path of its own: the same bits
+    as rotor_command, and any set with one thrust outside (or NaN) takes rotor_command itself."""
+    from flightctl.geometry import MotorCurve
+    t_max = VEH.thrust_max
+    curve = MotorCurve(t_max)
+    rng = np.random.default_rng(7)
+    sets = [list(rng.uniform(1e-9, t_max * (1 - 1e-12), 4)) for _ in range(200)]
+    sets += [[0.0, 1.0, 2.0, 3.0], [1.0, t_max, 2.0, 3.0], [1.0, 2.0, float("nan"), 3.0], [-1.0, 2.0, 3.0, 9e9]]
+    for thrusts in sets:
+        assert curve.commands(thrusts) == [rotor_command(t, t_max) for t in thrusts]
+    assert curve.commands([1.0, 2.0, float("nan"), 3.0])[2] == 0.0
+
+
 def test_non_finite_rotor_commands_never_reach_the_physics():
     plant = Plant(VEH, level_state(50.0))
     for _ in range(200):

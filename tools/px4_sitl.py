@@ -67,14 +67,16 @@ def armed_home(gcs, t_arm: float, timeout: float, alive):
         return home if home is not None and home.time_usec * 1e-6 >= t_arm - 0.5 else None
 
     deadline = time.monotonic() + timeout
-    while not fresh():
+    while True:
+        home = fresh()
+        if home is not None:
+            return home
         if time.monotonic() > deadline:
             raise ToolError(f"PX4 sent no home position set at its arming (t = {t_arm:.2f} s) in {timeout:g} s")
         gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION, timeout=1.0)
         problem = alive()
         if problem:
             raise ToolError(f"{problem} while waiting for the home at arming")
-    return fresh()
 
 
 def takeoff_report(latest: dict, home, target_alt: float) -> str:
