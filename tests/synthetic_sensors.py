@@ -274,6 +274,7 @@ class ImuSpec:
     accel_turn_on: float = 0.196        # m/s^2, sigma per axis
     gyro_bias: tuple | None = None      # fixed turn-on biases instead of drawn ones
     accel_bias: tuple | None = None
+    accel_bias_ramp: tuple | None = None  # (start s, (x, y, z) m/s^3): a steady bias drift from then on
 
 
 @dataclass(frozen=True)
@@ -386,6 +387,8 @@ def generate(sc: Scenario) -> list[Sample]:
         if k:
             gb = gb + gw_sd * d[6:9]
             ab = ab + aw_sd * d[9:12]
+            if imu.accel_bias_ramp is not None and t > imu.accel_bias_ramp[0]:
+                ab = ab + dt * np.asarray(imu.accel_bias_ramp[1])
         gyro = tuple(float(w[i] + gb[i] + g_sd * d[i]) for i in range(3))
         accel = tuple(float(f[i] + ab[i] + a_sd * d[3 + i]) for i in range(3))
         truth.append((p, v))

@@ -24,7 +24,7 @@ from flightctl.frames import (quat_ned_to_nwu, quat_nwu_to_ned, rates_flu_to_frd
                               vec_ned_to_nwu)
 from flightctl.params import NAME_MAX, ParamSet
 from flightctl.rotations import euler_to_quat, quat_to_matrix
-from tests.synthetic_sensors import (FIELD, Flight, GpsSpec, ImuSpec, LinearAcceleration, Scenario, Static,
+from tests.synthetic_sensors import (FIELD, BaroSpec, Flight, GpsSpec, ImuSpec, LinearAcceleration, Scenario, Static,
                                      Turntable, feed, fly, gauss_markov_floor, generate, heading_between,
                                      tilt_between)
 
@@ -761,6 +761,67 @@ def test_parameters_apply_while_running():
     assert est._active.gps_delay_us == 110_000  # reboot-required: at the next reset
     est.reset()
     assert est._active.gps_delay_us == 200_000
+
+
+def _ekf2_vertical_channel(ramp_start: float, rate: float, t_end: float, window: float, dt: float = 0.012):
+    """EKF2's vertical channel as a linear Kalman filter: height and vertical velocity (down), the
+    accelerometer's z bias and the barometer's offset state, with EKF2's default noises
+    (EKF2_ACC_NOISE 0.35 and EKF2_ACC_B_NOISE 0.003 per filter sample, EST_HGT_B_NSD 0.13 as a
+    density; GPS velocity 1.5 x 0.3 m/s and height 1.5 x 0.5 m at 5 Hz, barometer 3.5 m at 50 Hz)
+    on a vehicle at rest whose z bias drifts at ``rate`` m/s^3 from ``ramp_start``.  Returns the
+    mean height and vertical-velocity errors over the last ``window`` s."""
+    F = np.array([[1.0, dt, 0.0, 0.0], [0.0, 1.0, -dt, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    Q = np.diag([0.0, (0.35 * dt) ** 2, (0.003 * dt) ** 2, 0.13 ** 2 * dt])
+    P = np.diag([0.25, 0.01, 0.2 ** 2, 3.5 ** 2])
+    gps = ((np.array([0.0, 1.0, 0.0, 0.0]), (1.5 * 0.3) ** 2), (np.array([1.0, 0.0, 0.0, 0.0]), (1.5 * 0.5) ** 2))
+    baro = ((np.array([-1.0, 0.0, 0.0, 1.0]), 3.5 ** 2),)
+    x, bias, errors = np.zeros(4), 0.0, []
+    for k in range(1, int(round(t_end / dt)) + 1):
+        t = k * dt
+        if t > ramp_start:
+            bias += rate * dt
+        x = np.array([x[0] + dt * x[1], x[1] + dt * (bias - x[2]), x[2], x[3]])  # the truth is at rest
+        P = F @ P @ F.T + Q
+        due = (gps if abs(t / 0.2 - round(t / 0.2)) * 0.2 < dt / 2 else ()) + \
+              (baro if abs(t / 0.02 - round(t / 0.02)) * 0.02 < dt / 2 else ())
+        for H, R in due:
+            K = P @ H / (H @ P @ H + R)
+            x = x - K * (H @ x)
+            P = P - np.outer(K, H @ P)
+        if t >= t_end - window:
+            errors.append(x[:2].copy())
+    return tuple(np.mean(errors, axis=0))
+
+
+@pytest.mark.physics
+def test_with_ekf2s_defaults_the_vertical_channel_lags_a_drifting_bias_as_ekf2s_equations_do():
+    """The README's account of the vertical error on EKF2's defaults: at rest in the air (no
+    zero-velocity updates), on a near-perfect GPS and barometer, an accelerometer z bias drifting
+    at -0.0022 m/s^3 (about seed 2's over the paper's last 30 s) makes the height run 0.3 m and the
+    vertical velocity 0.2 m/s off after 40 s, because EKF2's noise floors let the filter trust
+    its accelerometer.  Our filter gives what the 4-state linear model of EKF2's vertical channel
+    gives, within 15 % (measured: -0.315 / -0.195 against -0.302 / -0.182), so the error is EKF2's
+    tuning, not our filter.  The parameter file for the sensors (GPS 0.05 m and 0.05 m/s, barometer
+    0.15 m) cuts it by more than 2x (measured -0.038 / -0.084)."""
+    ramp_start, rate, t_end = 40.0, -0.0022, 80.0
+    sc = Scenario(Static(), t_end, imu=ImuSpec(gyro_turn_on=0.0, accel_turn_on=0.0, gyro_walk=0.0, accel_walk=0.0,
+                                              accel_bias=(0.0, 0.0, 0.0),
+                                              accel_bias_ramp=(ramp_start, (0.0, 0.0, rate))),
+                  gps=GpsSpec(rate_hz=5.0, pos_sd=0.0, vert_sd=0.0, white_sd=0.01, vel_sd=0.01),
+                  baro=BaroSpec(noise_sd=0.1, drift=0.0), seed=3)
+
+    def errors(**values):
+        w = fly(Estimator(params(EKF2_REQ_GPS_H=2.0, **values)), sc, samples_of(sc), landed_until=20.0).window(70.0)
+        return (float(np.mean(w.position[:, 2] - w.truth_local[:, 2])),
+                float(np.mean(w.velocity[:, 2] - w.truth_velocity[:, 2])))
+
+    height, velocity = errors()
+    ref_height, ref_velocity = _ekf2_vertical_channel(ramp_start, rate, t_end, 10.0)
+    assert ref_height == pytest.approx(-0.302, abs=0.005) and ref_velocity == pytest.approx(-0.182, abs=0.005)
+    assert height == pytest.approx(ref_height, rel=0.15)
+    assert velocity == pytest.approx(ref_velocity, rel=0.15)
+    matched_height, matched_velocity = errors(EKF2_GPS_V_NOISE=0.05, EKF2_GPS_P_NOISE=0.05, EKF2_BARO_NOISE=0.15)
+    assert abs(matched_height) < abs(height) / 5 and abs(matched_velocity) < abs(velocity) / 2
 
 
 @pytest.mark.physics
