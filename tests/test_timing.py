@@ -164,3 +164,30 @@ def test_a_cpu_mask_pins_the_process_and_a_cpu_it_cannot_use_is_refused_by_name(
     with pytest.raises(ValueError, match=r"^LOOP_CPU_MASK 8388608 "):
         pin_to_cpus(beyond, "LOOP_CPU_MASK")
     assert os.sched_getaffinity(0) == before
+
+
+def test_bench_against_runs_each_tree_on_its_own_code_and_refuses_a_bad_revision(tmp_path):
+    """tools/bench_against.py (issue 13's same-run comparison): against HEAD, one pair flies the
+    paper's flight in this checkout and in a worktree of HEAD, each process checking that it
+    imported its own tree's flightctl, and on a clean checkout the two RMSEs are the same to the
+    bit (the same code, deterministic); the worktree is gone afterwards.  A revision that is not a commit is refused
+    by name before any work (exit 2)."""
+    tool = ROOT / "tools" / "bench_against.py"
+    bad = subprocess.run([sys.executable, str(tool), "--against", "no-such-revision"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2
+    assert "argument --against: 'no-such-revision' is not a commit" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+    out = tmp_path / "ab.json"
+    proc = subprocess.run([sys.executable, str(tool), "--against", "HEAD", "--pairs", "1", "--step-seconds", "1",
+                           "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads(out.read_text())
+    assert r["rmse_position"]["other"] == pytest.approx(0.0516318534, rel=1e-8)  # HEAD's paper flight, in process
+    if "uncommitted" not in r["here"]:  # a clean checkout is HEAD: the same flight to the bit
+        assert r["rmse_position"]["here"] == r["rmse_position"]["other"]
+        assert "the same to the bit" in proc.stdout
+    for key in ("us_per_simulated_ms", "controller_step_p50_us"):
+        assert len(r[key]["pair_ratios"]) == 1 and 0.2 < r[key]["pair_ratios"][0] < 5.0
+    listed = subprocess.run(["git", "worktree", "list"], cwd=ROOT, capture_output=True, text=True).stdout
+    assert "bench_against_" not in listed
