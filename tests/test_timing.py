@@ -170,8 +170,8 @@ def test_bench_against_runs_each_tree_on_its_own_code_and_refuses_a_bad_revision
     """tools/bench_against.py (issue 13's same-run comparison): against HEAD, one pair flies the
     paper's flight in this checkout and in a worktree of HEAD, each process checking that it
     imported its own tree's flightctl, and on a clean checkout the two RMSEs are the same to the
-    bit (the same code, deterministic); the worktree is gone afterwards.  A revision that is not a commit is refused
-    by name before any work (exit 2)."""
+    bit (the same code, deterministic); the worktree is gone afterwards.  A revision that is not
+    a commit is refused by name before any work (exit 2)."""
     tool = ROOT / "tools" / "bench_against.py"
     bad = subprocess.run([sys.executable, str(tool), "--against", "no-such-revision"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

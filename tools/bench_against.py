@@ -10,9 +10,10 @@ by pair, the order of the two swapped every pair, so a drift of the machine's sp
 each process pinned to ``--cpu`` when given, with PYTHONHASHSEED=0.  Each pair prints the wall
 time per simulated 1 kHz step (the inverse of ``inprocess_realtime_factor``) and the controller
 step's p50 for both trees, with the ratio of this checkout over the other (above 1: slower); the
-summary gives the ratios of the minima and of the medians.  The in-process flight's RMSE is printed for both, to show that the two fly the same
-scenario (b7b1b12 and issue 13's code agree to 4e-6 relative, not to the bit: the in-process
-transport now rounds samples and commands to float32, as MAVLink does).
+summary gives the ratios of the minima and of the medians.  The in-process flight's RMSE is
+printed for both, to show that the two fly the same scenario (b7b1b12 and issue 13's code agree
+to 4e-6 relative, not to the bit: the in-process transport now rounds samples and commands to
+float32, as MAVLink does).
 
 Timings on a shared machine move 10-30 % from run to run; only ratios of one run mean much.
 """
@@ -113,8 +114,8 @@ def main(argv=None) -> int:
         commit = ""
     if not commit:
         ap.error(f"argument --against: {args.against!r} is not a commit of {ROOT}")
-    here = git("rev-parse", "--short", "HEAD") + (" (with uncommitted changes)" if git("status", "--porcelain",
-                                                                                         "--untracked-files=no") else "")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    here = git("rev-parse", "--short", "HEAD") + (" (with uncommitted changes)" if dirty else "")
     with tempfile.TemporaryDirectory(prefix="bench_against_") as tmp:
         tree = Path(tmp) / "tree"
         git("worktree", "add", "--detach", "--quiet", str(tree), commit)
