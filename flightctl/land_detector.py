@@ -5,7 +5,9 @@ Three states, each entered only after its condition has held for a third of LNDM
 left at once (PX4's hysteresis), each implying the one before:
 
 - **ground contact**: low thrust (below LND_LOW_THR of hover), a descent commanded or already
-  maybe landed, no vertical movement (|v_z| below LNDMC_Z_VEL_MAX, 2.5 times that once landed),
+  maybe landed, no vertical movement (|v_z| below LNDMC_Z_VEL_MAX, 2.5 times that once landed,
+  or else the rate of the estimated height below it: PX4's z_deriv test, for a vertical
+  velocity estimate that an impact has biased while the height, held by its sensors, stays put),
   no horizontal movement (|v_xy| below LNDMC_XY_VEL_MAX);
 - **maybe landed**: ground contact, minimum thrust (below LND_MIN_THR of hover), no rotation
   (roll/pitch rate below LNDMC_ROT_MAX, 2.5 times that once landed);
@@ -31,6 +33,8 @@ from flightctl.geometry import motor_curve_from_params
 
 WIDEN_WHEN_LANDED = 2.5   # PX4: thresholds widen once landed, against a false take-off
 DESCENT_FACTOR = 1.1      # PX4: a descent is commanded at 1.1 LNDMC_Z_VEL_MAX or faster
+HEIGHT_RATE_TAU_S = 0.1   # s: the low-pass on the height's rate (EKF2 hands PX4's detector its z_deriv)
+HEIGHT_RATE_GAP_S = 0.05  # s: a longer gap between low-thrust steps restarts the rate from v_z
 
 
 class _Hysteresis:
@@ -90,6 +94,21 @@ class LandDetector:
         self._landed = _Hysteresis(landed, delay)
         self._hysteresis = (self._contact, self._maybe, self._landed)
         self.state = LandState(landed, landed, landed)
+        self._height = self._height_t = None  # the last low-thrust step's height (m, up) and time
+        self.height_rate = 0.0                # m/s, up: the estimated height's rate, low-passed
+
+    def _update_height_rate(self, t: float, z: float, vz: float) -> float:
+        """The rate of the estimated height (PX4's z_deriv), a first-order low-pass of its finite
+        difference, tracked only on low-thrust steps (the in-flight fast path skips it): after a
+        gap it restarts from the velocity estimate."""
+        last_t = self._height_t
+        if last_t is None or not 0.0 < t - last_t <= HEIGHT_RATE_GAP_S:
+            self.height_rate = vz
+        else:
+            dt = t - last_t
+            self.height_rate += ((z - self._height) / dt - self.height_rate) * min(1.0, dt / HEIGHT_RATE_TAU_S)
+        self._height, self._height_t = z, t
+        return self.height_rate
 
     def update(self, t: float, armed: bool, measurement, thrust_n: float, reference_climb_mps: float) -> LandState:
         """One step at time ``t`` (s): the estimate (NWU velocity, FLU rates), the total thrust
@@ -109,9 +128,11 @@ class LandDetector:
             wx, wy, _ = measurement.rates
             widen = WIDEN_WHEN_LANDED if landed_now else 1.0
             descending = reference_climb_mps <= -DESCENT_FACTOR * self.z_vel_max
+            z_vel_max = self.z_vel_max * widen
+            height_rate = self._update_height_rate(t, measurement.position[2], vz)
             contact = (thrust_n <= self.low_thrust
                        and (descending or self._maybe.state or landed_now)
-                       and abs(vz) < self.z_vel_max * widen
+                       and (abs(vz) < z_vel_max or abs(height_rate) < z_vel_max)
                        and math.hypot(vx, vy) < self.xy_vel_max)
             maybe = (thrust_n <= self.min_thrust and math.hypot(wx, wy) < self.rot_max * widen)
         contact = self._contact.update(contact, t)

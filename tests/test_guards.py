@@ -531,3 +531,33 @@ def test_the_land_detector_restarts_its_timers_after_flying_thrust():
     again = run(1.2, idle)
     landed_at = next(i for i, s in enumerate(again) if s.landed) * dt
     assert landed_at == pytest.approx(params["LNDMC_TRIG_TIME"], abs=3 * dt)  # three stages, each a step late
+
+
+def test_the_land_detector_trusts_a_still_height_over_a_biased_vertical_velocity():
+    """PX4's z_deriv test: on the ground after an impact the velocity estimate can read 0.4 m/s
+    while the height, held by its sensors, stays put; the vehicle is still landed a trigger time
+    later (the height's rate falls below LNDMC_Z_VEL_MAX within 0.05 s of its restart from v_z).
+    A height that really moves (a descent at 0.4 m/s, or 0.3 m/s beside a biased 0.4) is
+    movement, and never ground contact."""
+    from flightctl.land_detector import LandDetector
+    params = default_params().as_dict()
+    idle = 0.05 * params["VEH_MASS"] * 9.80665  # below LND_MIN_THR
+    dt = 0.004
+
+    def fly(height_rate, velocity, seconds=2.0):
+        land, states = LandDetector(params, landed=False), []
+        for k in range(int(round(seconds / dt))):
+            t = k * dt
+            m = Measurement((0.0, 0.0, 1.0 + height_rate * t), (0.0, 0.0, velocity), (1.0, 0.0, 0.0, 0.0),
+                            (0.0, 0.0, 0.0))
+            states.append(land.update(t, True, m, idle, -1.0))
+        return land, states
+
+    land, states = fly(0.0, 0.4)
+    landed_at = next(k for k, s in enumerate(states) if s.landed) * dt
+    assert landed_at == pytest.approx(params["LNDMC_TRIG_TIME"] + 0.048, abs=4 * dt)
+    assert abs(land.height_rate) < 1e-6
+    for height_rate, velocity in ((-0.4, -0.4), (-0.3, 0.4)):
+        land, states = fly(height_rate, velocity)
+        assert not any(s.ground_contact for s in states)
+        assert land.height_rate == pytest.approx(height_rate, rel=1e-6)
