@@ -100,9 +100,9 @@ class LandDetector:
     def _update_height_rate(self, t: float, z: float, vz: float) -> float:
         """The rate of the estimated height (PX4's z_deriv), a first-order low-pass of its finite
         difference, tracked only on low-thrust steps (the in-flight fast path skips it): after a
-        gap it restarts from the velocity estimate."""
+        gap, or from a non-finite value, it restarts from the velocity estimate."""
         last_t = self._height_t
-        if last_t is None or not 0.0 < t - last_t <= HEIGHT_RATE_GAP_S:
+        if last_t is None or not 0.0 < t - last_t <= HEIGHT_RATE_GAP_S or not math.isfinite(self.height_rate):
             self.height_rate = vz
         else:
             dt = t - last_t

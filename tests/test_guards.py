@@ -561,3 +561,5 @@ def test_the_land_detector_trusts_a_still_height_over_a_biased_vertical_velocity
         land, states = fly(height_rate, velocity)
         assert not any(s.ground_contact for s in states)
         assert land.height_rate == pytest.approx(height_rate, rel=1e-6)
+    land.height_rate = math.nan  # a non-finite rate restarts from the velocity at the next step
+    assert land._update_height_rate(2.0, 0.2, -0.3) == -0.3
