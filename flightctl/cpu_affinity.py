@@ -37,7 +37,7 @@ def pin_to_cpus(mask: int, name: str) -> None:
 def check_cpus(mask: int, name: str) -> None:
     """:func:`pin_to_cpus` tried and undone: ValueError naming ``name`` when this process cannot
     be pinned to ``mask``'s CPUs, the process's CPUs as they were either way."""
-    if not cpus_of(mask) or not hasattr(os, "sched_getaffinity"):
+    if not cpus_of(mask) or not hasattr(os, "sched_setaffinity"):
         pin_to_cpus(mask, name)  # nothing to pin, or the error of a system without affinity
         return
     before = os.sched_getaffinity(0)

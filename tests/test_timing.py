@@ -3,6 +3,7 @@ must divide.  Bounds are loose on purpose (a busy 2-core machine); tools/bench.p
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -187,7 +188,9 @@ def test_bench_against_runs_each_tree_on_its_own_code_and_refuses_a_bad_revision
     if "uncommitted" not in r["here"]:  # a clean checkout is HEAD: the same flight to the bit
         assert r["rmse_position"]["here"] == r["rmse_position"]["other"]
         assert "the same to the bit" in proc.stdout
-    for key in ("us_per_simulated_ms", "controller_step_p50_us"):
-        assert len(r[key]["pair_ratios"]) == 1 and 0.2 < r[key]["pair_ratios"][0] < 5.0
+    for key in ("us_per_simulated_ms", "controller_step_p50_us"):  # one pair: a figure from each tree
+        here, other = r[key]["here"], r[key]["other"]
+        assert len(here) == len(other) == 1 and all(math.isfinite(v) and v > 0 for v in here + other)
+        assert r[key]["pair_ratios"] == [here[0] / other[0]]
     listed = subprocess.run(["git", "worktree", "list"], cwd=ROOT, capture_output=True, text=True).stdout
     assert "bench_against_" not in listed
