@@ -59,7 +59,7 @@ HEARTBEAT_PERIOD_S = 1.0
 STOP_GRACE_S = 0.25         # after motors to zero on a signal: answer one more sample, or wait this long
 ALARM_PERIOD_S = 1.0        # a repeating numerical alarm is sent at most this often
 ALIVE_CHECK_S = 0.1
-LIFTOFF_CLIMB_M = 0.1      # a takeoff adapts nothing until the vehicle has climbed this far from its rest
+LIFTOFF_CLIMB_M = 0.1      # a ground start adapts nothing until the vehicle has climbed this far from its rest
 AUTO_ARM_RETRY_S = 0.5      # a ground start whose arming is refused tries again this often ...
 AUTO_ARM_WAIT_S = 60.0      # ... for this long (flight time), then gives up
 NOT_AT_REST_WARN_US = 2_000_000   # the estimator unaligned and the vehicle moving this long: said once
@@ -152,7 +152,7 @@ class FlightLoop:
         self._in_step = False
         self._flown = False
         self._takeoff_end = math.inf
-        self._liftoff_z = None            # TAKEOFF: adaptation frozen until the vehicle climbed LIFTOFF_CLIMB_M (None: off)
+        self._liftoff_z = None            # a ground start: nothing adapts until the vehicle climbed LIFTOFF_CLIMB_M (None: off)
         self._mission_trajectory = None
         self._hold_start = 0.0
         self._last_alarm_s = -math.inf
@@ -359,7 +359,9 @@ class FlightLoop:
         liftoff_z = self._liftoff_z
         if liftoff_z is not None and measurement.position[2] >= liftoff_z:
             self._liftoff_z = liftoff_z = None  # off the ground: from here on the land detector decides
-        freeze = land.state.maybe_landed or not modes.flying or (liftoff_z is not None and flown_mode is Mode.TAKEOFF)
+        # before the liftoff the ground holds the vehicle, in the takeoff or in a mission that climbs itself:
+        # its reaction is no disturbance to learn
+        freeze = land.state.maybe_landed or not modes.flying or liftoff_z is not None
         out, commands, flags = guarded_step(self.controller, measurement, reference, dt, freeze, self.params)
         if self._delay_s:
             end = time.perf_counter() + self._delay_s

@@ -16,7 +16,7 @@ from flightctl.missions import Truncated
 from flightctl.param_decls import default_params
 from flightctl.trajectory import Hover, PaperTrajectory, Step, load_qgc_plan, load_waypoint_csv
 from sim_bridge.harness.runner import run_flight
-from sim_bridge.param_decls import default_sim_params
+from sim_bridge.param_decls import default_sim_params, sensor_preset_params
 
 from ports import free_port
 
@@ -101,7 +101,9 @@ def test_the_takeoff_and_hold_csv_peaks_at_its_2_5_m(tmp_path):
     result, watch = fly(mission, "ground", "land")
     assert 2.5 <= watch.peak_z <= 2.55, watch.peak_z
     assert [new for _, new, _ in result.mode_history] == ["ground", "takeoff", "mission", "land", "disarmed"]
-    assert result.rmse_position == pytest.approx(0.0027317, rel=0.02)  # deterministic (declared defaults)
+    # deterministic (declared defaults); 0.0027 before adaptation waited for the liftoff in a mission that climbs
+    # itself too: the vehicle hops a few cm above the slow first leg on ground effect, and is held there unlearned
+    assert result.rmse_position == pytest.approx(0.009925, rel=0.02)
 
 
 @pytest.mark.e2e
@@ -118,3 +120,23 @@ def test_the_command_line_lands_a_duration_flight_and_a_then_land_csv(tmp_path):
         assert proc.returncode == 0, proc.stderr
         s = json.loads(out.read_text())
         assert [m[1] for m in s["mode_history"]][-2:] == ["land", "disarmed"] and s["end"] == "completed"
+
+
+def test_a_mission_that_climbs_from_the_ground_adapts_nothing_to_the_ground_before_liftoff(tmp_path):
+    """A CSV from 0 m flown from a ground start on the raw sensors (flightctl's own estimate):
+    the mission climbs itself (no takeoff phase), and its slow first leg starts a few cm below an
+    estimate that rests a little high.  Until the vehicle has climbed LIFTOFF_CLIMB_M nothing
+    adapts, as in a takeoff, so the ground's reaction is never learned as a disturbance: no rotor
+    saturates (before, the first 1.7 s saturated 1.9 % of this seed's steps, and 6.1 % over
+    MAVLink, where the flight ended out_of_limits)."""
+    csv = tmp_path / "climb_from_zero.csv"
+    csv.write_text("t,x,y,z\n0,0,0,0\n8,0,0,2.5\n20,1,0,2.5\n")
+    sim = default_sim_params()
+    sim.update(sensor_preset_params("raw"))
+    sim.update({"SIM_SEED": 1})
+    result = run_flight(default_params().as_dict(), sim.as_dict(), load_waypoint_csv(csv), control_rate_hz=RATE_HZ,
+                        start="ground", then="land")
+    assert result.end == "completed" and result.loop_summary["state_source"] == "ekf"
+    assert [new for _, new, _ in result.mode_history] == ["ground", "takeoff", "mission", "land", "disarmed"]
+    assert result.saturation_fraction == 0.0
+    assert result.rmse_position == pytest.approx(0.0632, rel=0.02)  # deterministic (seed 1)
