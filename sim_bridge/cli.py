@@ -129,8 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="band-limited white process noise on the accelerations (SIM_NOISE_EN=1)")
     ap.add_argument("--sensors", choices=SENSOR_PRESETS,
                     help="ideal, light, typical: an estimator's output in ODOMETRY (SIM_EP_*, SIM_GYR_*, "
-                         "SIM_SNS_DELAY; what flightctl flies on); raw (Gazebo's iris sensors), raw-light (a "
-                         "better IMU and GPS): raw sensors in HIL_SENSOR / HIL_GPS, each at its own rate, "
+                         "SIM_SNS_DELAY; what flightctl flies on); raw (Gazebo Classic's iris sensors as PX4 v1.15 "
+                         "flies them), raw-light (a better IMU and GPS), raw-gz (today's Gazebo: white noise, "
+                         "no IMU bias): raw sensors in HIL_SENSOR / HIL_GPS, each at its own rate, "
                          "ODOMETRY off (what PX4 flies on).  Default: as the parameters say (ideal)")
     ap.add_argument("--seed", type=cli_args.count, metavar="N", help="seed of every random process (SIM_SEED)")
     ap.add_argument("--duration", type=cli_args.non_negative, metavar="S",

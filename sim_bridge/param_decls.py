@@ -78,7 +78,7 @@ DECLARATIONS: tuple[Param, ...] = (
          "flightctl flies on it.  PX4's EKF2 fuses an ODOMETRY it receives as external vision"
          " (EKF2_EV_CTRL 15 by default), so the raw presets turn it off: PX4 then flies on its own"
          " estimate from HIL_SENSOR and HIL_GPS."),
-    # raw sensors (sim_bridge/raw_sensors.py; --sensors raw|raw-light set these): what HIL_SENSOR
+    # raw sensors (sim_bridge/raw_sensors.py; --sensors raw|raw-light|raw-gz set these): what HIL_SENSOR
     # and HIL_GPS carry when SIM_RAW_EN is 1, each at its own rate
     _int("SIM_RAW_EN", 0, 0, 1, "-", "Raw sensor model in HIL_SENSOR / HIL_GPS (1), or the estimator's output (0)"),
     _real("SIM_IMU_G_ND", 0.0, 0.0, 0.1, "rad/s/sqrt(Hz)", "Gyro white-noise density (raw IMU)"),
@@ -139,12 +139,12 @@ SENSOR_PARAMS = {  # SensorSpec field -> parameter
 }
 
 
-SENSOR_PRESETS = ("ideal", "light", "typical", "raw", "raw-light")
+SENSOR_PRESETS = ("ideal", "light", "typical", "raw", "raw-light", "raw-gz")
 
 
 def sensor_preset_params(name: str) -> dict:
     """The SIM_ parameter values of a sensor preset.  ideal, light, typical: the estimator-output
-    model (ODOMETRY, what flightctl flies on; SIM_RAW_EN 0).  raw, raw-light: the raw sensors in
+    model (ODOMETRY, what flightctl flies on; SIM_RAW_EN 0).  raw, raw-light, raw-gz: the raw sensors in
     HIL_SENSOR / HIL_GPS at their own rates (sim_bridge/raw_sensors.py), ODOMETRY off (PX4's EKF2
     would fuse it as vision), the estimator-output model ideal."""
     from .raw_sensors import PRESETS as RAW_PRESETS

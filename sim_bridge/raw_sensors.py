@@ -94,6 +94,14 @@ class RawSpec:
 #  raw-light: a better IMU (ICM-42688-P datasheet: gyro 2.8 mdps/sqrt(Hz) = 4.9e-5 rad/s/sqrt(Hz),
 #   accel 70 ug/sqrt(Hz) = 6.9e-4 m/s^2/sqrt(Hz); the random walks and turn-on biases a quarter of
 #   the ADIS-derived ones) and the same GPS error at 10 Hz with a third of the velocity noise.
+#  raw-gz: the IMU, barometer and magnetometer PX4 simulates since 2025 (PX4-gazebo-models' x500,
+#   commits 1a73e1f and 23170a9 of 2025-02-25, PX4's default simulator since v1.14; Gazebo Classic
+#   dropped its biases too, sitl_gazebo-classic #1065 of 2025-03-06, "the random walk causes very
+#   poor altitude hold"): white noise only, no turn-on bias and no random walk.  gz's figures are
+#   per-sample standard deviations, so the densities here are those times sqrt(dt): IIM42653 gyro
+#   0.05 deg/s and accelerometer 0.65 mg per 250 Hz sample (x and y; gz gives z 0.70 mg, one
+#   figure per sensor here), IIS2MDC magnetometer 3 mgauss per 100 Hz sample, BMP390 barometer
+#   3 Pa at 50 Hz; the GPS as raw (gz's navsat sensor has no error model).
 PRESETS = {
     "raw": RawSpec(1.8665e-4, 3.8785e-5, 1000.0, 0.0087, 1.86e-3, 6.0e-3, 300.0, 0.196,
                    50.0, 1.0, 0.0, 100.0, 4.0e-4, 6.4e-6, 600.0,
@@ -101,6 +109,10 @@ PRESETS = {
     "raw-light": RawSpec(4.9e-5, 9.7e-6, 1000.0, 0.0022, 6.9e-4, 1.5e-3, 300.0, 0.049,
                          50.0, 1.0, 0.0, 100.0, 4.0e-4, 6.4e-6, 600.0,
                          10.0, 0.12, 0.0028, 0.0056, 0.24, 0.0042, 0.0084),
+    "raw-gz": RawSpec(0.0008726646 * math.sqrt(1.0 / 250.0), 0.0, 1000.0, 0.0,
+                      0.65e-3 * 9.80665 * math.sqrt(1.0 / 250.0), 0.0, 300.0, 0.0,
+                      50.0, 3.0, 0.0, 100.0, 3.0e-3 * math.sqrt(1.0 / 100.0), 0.0, 600.0,
+                      5.0, 0.12, 0.0028, 0.0056, 0.24, 0.0126, 0.0253),
 }
 
 

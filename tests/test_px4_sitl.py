@@ -58,7 +58,7 @@ def test_ekf2_compare_never_reads_an_earlier_runs_results(tmp_path, monkeypatch)
         seen.append((work / "log").exists())
         return subprocess.CompletedProcess(cmd, 1, "", "a flight that failed\n")
     monkeypatch.setattr(ekf2_compare.subprocess, "run", failing_run)
-    args = ekf2_compare.argparse.Namespace(px4="/nonexistent", hold=1.0, alt=2.5, no_isolate=True, timeout=10)
+    args = ekf2_compare.argparse.Namespace(px4="/nonexistent", hold=1.0, alt=2.5, no_isolate=True, timeout=10, sensors="raw")
     with pytest.raises(RuntimeError, match="flightctl flight of seed 1 failed"):
         ekf2_compare.fly_flightctl(args, 1, tmp_path)
     with pytest.raises(RuntimeError, match="PX4 flight of seed 1 failed"):
@@ -90,7 +90,7 @@ def test_ekf2_compare_takes_flightctls_latency_from_the_same_flight_without_its_
                                                             "p99": 700.0 if logged else 400.0}}))
         return subprocess.CompletedProcess(cmd, 0, "", "")
 
-    args = ekf2_compare.argparse.Namespace(px4="/nonexistent", hold=1.0, alt=2.5, no_isolate=True, timeout=10)
+    args = ekf2_compare.argparse.Namespace(px4="/nonexistent", hold=1.0, alt=2.5, no_isolate=True, timeout=10, sensors="raw")
     monkeypatch.setattr(ekf2_compare.subprocess, "run", lambda cmd, **kw: fake_run(cmd, 0.05, **kw))
     r = ekf2_compare.fly_flightctl(args, 1, tmp_path / "same")
     assert len(calls) == 2 and "--log" in calls[0] and "--log" not in calls[1]

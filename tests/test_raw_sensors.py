@@ -71,7 +71,7 @@ class Validator:
         self.prev = values
 
 
-@pytest.mark.parametrize("preset", ["raw", "raw-light"])
+@pytest.mark.parametrize("preset", ["raw", "raw-light", "raw-gz"])
 def test_no_two_hil_sensor_alike_and_nothing_goes_stale_at_rest(preset):
     samples = stream(iris_sim(preset), 751)
     sensors = [hil_sensor(m) for m in samples]
@@ -95,6 +95,26 @@ def test_no_two_hil_sensor_alike_and_nothing_goes_stale_at_rest(preset):
         assert best < 100, field
     at_rest = sum(s.zacc for s in sensors) / len(sensors)
     assert at_rest == pytest.approx(-GRAVITY_MPS2, abs=0.7)  # FRD: up is -z; plus a turn-on bias
+
+
+def test_raw_gz_is_todays_gazebo_white_noise_of_the_stated_size_and_no_bias():
+    """raw-gz: gz's x500 sensors (sim_bridge/raw_sensors.py cites them), per-sample standard
+    deviations 0.05 deg/s (gyro), 0.65 mg (accelerometer), 3 Pa (barometer) and no bias at all: at
+    rest every mean is the truth to within its standard error."""
+    n = 2000
+    sensors = [hil_sensor(m) for m in stream(iris_sim("raw-gz", seed=3), n)]
+    gyro_sd, accel_sd = math.radians(0.05), 0.65e-3 * 9.80665
+    for field, truth, sd in (("xgyro", 0.0, gyro_sd), ("ygyro", 0.0, gyro_sd), ("zgyro", 0.0, gyro_sd),
+                             ("xacc", 0.0, accel_sd), ("yacc", 0.0, accel_sd), ("zacc", -GRAVITY_MPS2, accel_sd)):
+        values = [getattr(s, field) for s in sensors]
+        mean = sum(values) / n
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+        assert std == pytest.approx(sd, rel=0.06), field  # 2000 draws: 1.6 % standard error
+        assert abs(mean - truth) < 4.0 * sd / math.sqrt(n), field
+    pressures = [s.abs_pressure * 100.0 for s in sensors if s.fields_updated & FIELDS_BARO == FIELDS_BARO]
+    mean = sum(pressures) / len(pressures)
+    std = math.sqrt(sum((v - mean) ** 2 for v in pressures) / (len(pressures) - 1))
+    assert len(pressures) == n // 5 and std == pytest.approx(3.0, rel=0.15)
 
 
 def test_fields_updated_names_exactly_the_groups_updated_at_their_rates():

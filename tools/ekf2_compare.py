@@ -56,7 +56,7 @@ def fly_px4(args, seed: int, out: Path) -> dict:
            "--alt", f"{args.alt:g}", "--out", str(work), "--json", str(out / f"px4_seed{seed}.json"), "--quiet"]
     if not args.no_isolate:
         cmd.append("--isolate")
-    cmd += ["--", "--seed", str(seed)]
+    cmd += ["--sensors", args.sensors, "--", "--seed", str(seed)]
     print(f"PX4, seed {seed}: {' '.join(cmd)}", file=sys.stderr, flush=True)
     path = out / f"px4_seed{seed}.json"
     path.unlink(missing_ok=True)  # an earlier run's result must not stand in for a failed flight
@@ -85,7 +85,7 @@ def fly_flightctl(args, seed: int, out: Path) -> dict:
     cmd = [sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
            "--est", "ekf", "--params", str(ROOT / "params" / "iris.params"), "--mission", str(mission),
            "--then", "land", "--gcs", "0", "--quiet", "--log", str(work / "log"), "--summary-json", str(summary),
-           "--", "--vehicle", "iris", "--seed", str(seed), "--summary-json", str(sim_summary)]
+           "--", "--vehicle", "iris", "--sensors", args.sensors, "--seed", str(seed), "--summary-json", str(sim_summary)]
     print(f"flightctl, seed {seed}: {' '.join(cmd)}", file=sys.stderr, flush=True)
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=args.timeout)
     if not summary.exists():
@@ -137,6 +137,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=cli_args.positive_count, default=3, metavar="N", help="seeds 1..N (default 3)")
     ap.add_argument("--hold", type=cli_args.positive, default=30.0, metavar="S", help="hold seconds (default 30)")
     ap.add_argument("--alt", type=cli_args.positive, default=2.5, metavar="M", help="hold height (default 2.5)")
+    ap.add_argument("--sensors", default="raw", choices=("raw", "raw-light", "raw-gz"),
+                    help="sim_bridge's raw sensor preset for both (default raw: Gazebo Classic's iris as PX4 "
+                         "v1.15 flies it; raw-gz: today's Gazebo, white noise and no IMU bias)")
     ap.add_argument("--only", choices=("px4", "flightctl"), help="fly one side only")
     ap.add_argument("--no-isolate", action="store_true", help="run PX4 without a network namespace of its own")
     ap.add_argument("--timeout", type=cli_args.positive, default=600.0, metavar="S", help="wall seconds per flight")
@@ -160,7 +163,7 @@ def main(argv=None) -> int:
         print(f"ekf2_compare.py: {exc}", file=sys.stderr)
         return 3
     lines = [f"Estimation error against sim_bridge's truth over a {args.hold:g} s hold at {args.alt:g} m "
-             "(iris, raw sensors, lockstep 250 Hz), p95; round trip sample -> command (wall clock;"
+             f"(iris, --sensors {args.sensors}, lockstep 250 Hz), p95; round trip sample -> command (wall clock;"
              " flightctl's from the same flight without its CSV log):", "",
              "| estimator | seed | horizontal [m] | vertical [m] | tilt [deg] | heading [deg] | round trip p50 / p99 [us] | samples |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]

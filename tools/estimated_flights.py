@@ -47,8 +47,11 @@ SCENARIOS = ("paper", "hover_gusts")
 RATE_HZ = 250.0
 
 
+RAW_PRESETS = ("raw", "raw-light", "raw-gz")
+
+
 def fly(task):
-    scenario, variant, seed = task
+    scenario, variant, seed, sensors = task
     ctrl = default_params()
     ctrl_over, sim_over, source = VARIANTS[variant]
     if isinstance(ctrl_over, Path):
@@ -57,7 +60,7 @@ def fly(task):
         ctrl.update(ctrl_over)
     sim = default_sim_params()
     if source == "ekf":
-        sim.update(sensor_preset_params("raw"))
+        sim.update(sensor_preset_params(sensors))
     sim.update(sim_over)
     sim.update({"SIM_SEED": seed})
     if scenario == "hover_gusts":
@@ -81,6 +84,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=cli_args.positive_count, default=3, help="seeds 1..N (default 3)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma list of {', '.join(SCENARIOS)}")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+    ap.add_argument("--sensors", default="raw", choices=RAW_PRESETS,
+                    help="sim_bridge's raw sensor preset (default raw: Gazebo Classic's iris as PX4 v1.15 "
+                         "flies it; raw-gz: today's Gazebo, white noise and no IMU bias)")
     ap.add_argument("--jobs", type=cli_args.positive_count, default=2, help="worker processes (default 2)")
     ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     args = ap.parse_args(argv)
@@ -90,7 +96,7 @@ def main(argv=None) -> int:
         for item in items:
             if item not in known:
                 ap.error(f"unknown {name} {item!r}; allowed: {', '.join(known)}")
-    tasks = [(sc, v, seed) for sc in scenarios for v in variants for seed in range(1, args.seeds + 1)]
+    tasks = [(sc, v, seed, args.sensors) for sc in scenarios for v in variants for seed in range(1, args.seeds + 1)]
     results = {}
     with ProcessPoolExecutor(args.jobs) as pool:
         for i, (task, result) in enumerate(pool.map(fly, tasks), 1):
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
                   f"{result['rmse_position_true']:.4f} m ({result['wall_s']:.1f} s)", file=sys.stderr, flush=True)
     print(f"\n{'scenario':<12} {'variant':<12} {'seed':>4} {'horiz p95':>10} {'vert p95':>9} {'tilt p95':>9} "
           f"{'head p95':>9} {'true RMSE':>10} {'saturation':>10}")
-    for (sc, v, seed), r in results.items():
+    for (sc, v, seed, _), r in results.items():
         e = r["estimation_error"]
         cells = [f"{e[k]:.3f}" if e.get(k) is not None else "-" for k in
                  ("horizontal_p95_m", "vertical_p95_m", "tilt_p95_deg", "heading_p95_deg")]
@@ -108,7 +114,8 @@ def main(argv=None) -> int:
               + ("  DIVERGED" if r["diverged"] else ""))
     if args.json:
         cli_args.write_text_atomically(args.json, json.dumps(
-            [{"scenario": sc, "variant": v, "seed": seed, **r} for (sc, v, seed), r in results.items()], indent=2))
+            [{"scenario": sc, "variant": v, "seed": seed, "sensors": sensors, **r}
+             for (sc, v, seed, sensors), r in results.items()], indent=2))
     return 0
 
 

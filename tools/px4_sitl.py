@@ -481,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--px4", metavar="DIR", help="PX4 px4_sitl_default build directory (default: $PX4_SITL_DIR)")
     ap.add_argument("--realtime", action="store_true", help="sim_bridge in real time (default: lockstep)")
-    ap.add_argument("--sensors", default="raw", choices=("raw", "raw-light"), help="sim_bridge's raw sensor preset (default raw)")
+    ap.add_argument("--sensors", default="raw", choices=("raw", "raw-light", "raw-gz"), help="sim_bridge's raw sensor preset (default raw)")
     ap.add_argument("--alt", type=cli_args.positive, default=2.5, metavar="M", help="takeoff height above the home (default 2.5)")
     ap.add_argument("--hold", type=cli_args.positive, default=30.0, metavar="S", help="simulated seconds to hold (default 30)")
     ap.add_argument("--instance", type=cli_args.count, default=0, metavar="N", help="PX4 instance (TCP 4560+N, UDP 18570+N; default 0)")
