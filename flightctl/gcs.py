@@ -336,7 +336,7 @@ class GroundStation(GcsPort):
     def _build_global_position_int(self, loop) -> list:
         m = loop.last_sample.measurement
         lat, lon, alt_mm = frames.ned_to_global_int(frames.vec_nwu_to_ned(m.position), self.home)
-        home_alt_mm = frames.ned_to_global_int((0.0, 0.0, 0.0), self.home)[2]
+        home_alt_mm = frames.ned_to_global_int(frames.vec_nwu_to_ned((0.0, 0.0, loop.home_z)), self.home)[2]
         velocity_cmps = frames.vec_mps_to_cmps(frames.vec_nwu_to_ned(m.velocity))
         hdg = heading_cdeg(messages.euler_ned(m.quaternion)[2])
         return [self.link.mav.global_position_int_encode(self._time_ms(loop), lat, lon, alt_mm, alt_mm - home_alt_mm,
@@ -350,10 +350,13 @@ class GroundStation(GcsPort):
         return [self.link.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, state)]
 
     def _build_home_position(self, loop) -> list:
-        """Home is the local frame's origin; q (1, 0, 0, 0): level, facing north."""
-        lat, lon, alt_mm = frames.ned_to_global_int((0.0, 0.0, 0.0), self.home)
+        """Home is above the local frame's origin at the height where the vehicle last armed on
+        the ground (the loop's home_z; the mission's heights are up from it); q (1, 0, 0, 0):
+        level, facing north."""
+        home_ned = frames.vec_nwu_to_ned((0.0, 0.0, loop.home_z))
+        lat, lon, alt_mm = frames.ned_to_global_int(home_ned, self.home)
         t_us = self._elapsed_us(loop) if loop.last_sample is not None else 0
-        return [self.link.mav.home_position_encode(lat, lon, alt_mm, 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0),
+        return [self.link.mav.home_position_encode(lat, lon, alt_mm, *home_ned, (1.0, 0.0, 0.0, 0.0),
                                                    0.0, 0.0, 0.0, t_us)]
 
     def _build_position_target_local_ned(self, loop) -> list:

@@ -154,6 +154,7 @@ class FlightLoop:
         self._takeoff_end = math.inf
         self._liftoff_z = None            # a ground start: nothing adapts until the vehicle climbed LIFTOFF_CLIMB_M (None: off)
         self._mission_trajectory = None
+        self.home_z = 0.0                 # home's height in the local frame: where it last armed on the ground
         self._hold_start = 0.0
         self._last_alarm_s = -math.inf
         self._next_alive_s = 0.0
@@ -232,6 +233,7 @@ class FlightLoop:
             if old is Mode.HOLD:  # resume where the mission was when the hold began
                 self._mission_trajectory = Shifted(self._mission_trajectory, t - self._hold_start)
             elif new is Mode.TAKEOFF:
+                self.home_z = here[2]  # PX4's home: the mission's heights are up from it
                 self._mission_trajectory, climb_s = takeoff_trajectory(self.mission, here, t)
                 self._takeoff_end = t + climb_s
                 self._liftoff_z = here[2] + LIFTOFF_CLIMB_M  # adaptation waits until it is off the ground
@@ -801,6 +803,7 @@ class FlightLoop:
             "duration_s": 0.0 if self.last_time_usec is None else (self.last_time_usec - self.t0_usec) * 1e-6,
             "steps": self.stats.steps,
             "state_source": self.source or self.state_source.name,
+            "home_z_m": self.home_z,
             "saturation_fraction": self.saturated_steps / n if n else None,
             "loop": {"rate_hz": self.stats.rate_hz(), "control_rate_hz": self.options.rate_hz,
                      "lockstep": self.transport.lockstep,

@@ -50,6 +50,25 @@ class AtStart:
         return Step(here, (here[0] + 1.0, here[1], here[2]), 1.0, self.duration)
 
 
+class AboveHome:
+    """``mission`` flown up from home: every point raised by ``home_z``, the height of the local
+    frame at which the vehicle armed on the ground (PX4 sets its home there, and a mission's
+    altitudes are relative to it).  An estimator's local origin need not be the ground: EKF2's
+    height is continuous through its GPS origin (initReference), so the ground a vehicle rests on
+    reads whatever height the filter had reached by then.  Without this a mission that ends at
+    0 m would end below (or above) the ground the vehicle took off from."""
+
+    def __init__(self, mission, home_z: float):
+        self.mission, self.home_z = mission, float(home_z)
+        self.duration = mission.duration
+
+    def sample(self, t: float):
+        r = self.mission.sample(t)
+        x, y, z = r.position
+        return Reference((x, y, z + self.home_z), r.velocity, r.acceleration, r.jerk, r.snap, r.yaw,
+                         r.yaw_rate, r.yaw_acceleration)
+
+
 class Truncated:
     """A mission flown only for its first ``duration`` seconds (short test flights)."""
 
@@ -136,8 +155,11 @@ def takeoff_time(mission, ground_position) -> float:
 
 def takeoff_trajectory(mission, ground_position, t_start: float):
     """(The climb from ``ground_position`` to the mission, then the mission, from loop time
-    ``t_start``; the climb's duration).  A Truncated (--duration) limit counts the takeoff too."""
+    ``t_start``; the climb's duration).  The mission is flown up from home, the height of
+    ``ground_position`` (:class:`AboveHome`).  A Truncated (--duration) limit counts the takeoff too."""
     inner = mission.mission if isinstance(mission, Truncated) else mission
+    if ground_position[2] != 0.0:
+        inner = AboveHome(inner, ground_position[2])
     climb_s = takeoff_time(inner, ground_position)
     flight = TakeoffThen(inner, ground_position, climb_s) if climb_s else inner
     if isinstance(mission, Truncated):

@@ -58,6 +58,7 @@ class FakeLoop:
         for latency_us in (100, 200, 300):
             self.stats.record(0, 0, latency_us * 1000, None)
         self.mission = SimpleNamespace(duration=30.0)
+        self.home_z = 0.25  # armed on the ground at 0.25 m up in the local frame
         self.truth_score = SimpleNamespace(last_errors=(0.01, 0.02, 0.3, 1.5))  # estimate vs the simulator's truth
         self.requests: list[str] = []
         self.answers: dict[str, tuple[bool, str]] = {}
@@ -207,7 +208,7 @@ def test_telemetry_is_the_ned_view_of_the_paper_frame_state(h):
     assert (pos.vx, pos.vy, pos.vz) == pytest.approx((0.4, -0.5, -0.6), abs=1e-6)
     glob = by_type(msgs, "GLOBAL_POSITION_INT")[-1]
     assert frames.global_int_to_ned(glob.lat, glob.lon, glob.alt) == pytest.approx((1.0, -2.0, -3.0), abs=0.02)
-    assert glob.relative_alt == 3000 and (glob.vx, glob.vy, glob.vz) == (40, -50, -60)
+    assert glob.relative_alt == 2750 and (glob.vx, glob.vy, glob.vz) == (40, -50, -60)
     assert glob.hdg == round((360.0 - math.degrees(0.3)) * 100)
     target = by_type(msgs, "POSITION_TARGET_LOCAL_NED")[-1]
     assert (target.x, target.y, target.z, target.vx, target.vy, target.vz) == pytest.approx(
@@ -221,7 +222,9 @@ def test_telemetry_is_the_ned_view_of_the_paper_frame_state(h):
     assert (servo.servo1_raw, servo.servo2_raw, servo.servo3_raw, servo.servo4_raw) == (1500, 1600, 1700, 1800)
     assert by_type(msgs, "EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
     home = by_type(msgs, "HOME_POSITION")[-1]
-    assert frames.global_int_to_ned(home.latitude, home.longitude, home.altitude) == pytest.approx((0, 0, 0), abs=0.01)
+    # home: above the origin at the height where the vehicle armed on the ground (the loop's home_z)
+    assert frames.global_int_to_ned(home.latitude, home.longitude, home.altitude) == pytest.approx((0, 0, -0.25), abs=0.01)
+    assert (home.x, home.y, home.z) == pytest.approx((0.0, 0.0, -0.25))
     status = by_type(msgs, "SYS_STATUS")[-1]
     assert status.onboard_control_sensors_health == status.onboard_control_sensors_present != 0
     named = {m.name: m.value for m in by_type(msgs, "NAMED_VALUE_FLOAT")}

@@ -124,11 +124,11 @@ def test_the_command_line_lands_a_duration_flight_and_a_then_land_csv(tmp_path):
 
 def test_a_mission_that_climbs_from_the_ground_adapts_nothing_to_the_ground_before_liftoff(tmp_path):
     """A CSV from 0 m flown from a ground start on the raw sensors (flightctl's own estimate):
-    the mission climbs itself (no takeoff phase), and its slow first leg starts a few cm below an
-    estimate that rests a little high.  Until the vehicle has climbed LIFTOFF_CLIMB_M nothing
-    adapts, as in a takeoff, so the ground's reaction is never learned as a disturbance: no rotor
-    saturates (before, the first 1.7 s saturated 1.9 % of this seed's steps, and 6.1 % over
-    MAVLink, where the flight ended out_of_limits)."""
+    the mission climbs itself (no takeoff phase), its slow first leg starting on the ground, up from
+    home.  Until the vehicle has climbed LIFTOFF_CLIMB_M nothing adapts, as in a takeoff, so the
+    ground's reaction is never learned as a disturbance: no rotor saturates (before, the first
+    1.7 s saturated 1.9 % of this seed's steps, and 6.1 % over MAVLink, where the flight ended
+    out_of_limits)."""
     csv = tmp_path / "climb_from_zero.csv"
     csv.write_text("t,x,y,z\n0,0,0,0\n8,0,0,2.5\n20,1,0,2.5\n")
     sim = default_sim_params()
@@ -139,4 +139,29 @@ def test_a_mission_that_climbs_from_the_ground_adapts_nothing_to_the_ground_befo
     assert result.end == "completed" and result.loop_summary["state_source"] == "ekf"
     assert [new for _, new, _ in result.mode_history] == ["ground", "takeoff", "mission", "land", "disarmed"]
     assert result.saturation_fraction == 0.0
-    assert result.rmse_position == pytest.approx(0.0632, rel=0.02)  # deterministic (seed 1)
+    assert result.rmse_position == pytest.approx(0.0612, rel=0.02)  # deterministic (seed 1)
+
+
+def test_a_mission_flies_up_from_home_where_the_estimators_origin_is_not_the_ground():
+    """On today's Gazebo sensors (raw-gz) the estimate of a vehicle resting on the ground reads
+    0.14 m by the time it arms: the local origin is EKF2's, set at the first good GPS fix with
+    the height the filter had reached (initReference).  The mission's heights are up from home,
+    the height where it armed (PX4's home), so a mission that ends at 0 m ends on that ground.
+    Before, it ended 0.14 m below it: the vehicle touched down 0.7 s early and the rotors
+    saturated on 1.2 % of the steps of this seed's flight (at 0.06 % now)."""
+    sim = default_sim_params()
+    sim.update(sensor_preset_params("raw-gz"))
+    sim.update({"SIM_SEED": 1})
+    steps = []
+    class Last:
+        def write_step(self, t, sample, out, controller, commands, latency_us, mode):
+            if str(mode) == "mission":
+                steps.append(out.reference.position[2])
+    result = run_flight(default_params().as_dict(), sim.as_dict(), PaperTrajectory(), control_rate_hz=RATE_HZ,
+                        start="ground", then="land", observers=[Last()])
+    home_z = result.loop_summary["home_z_m"]
+    assert result.end == "completed" and result.loop_summary["state_source"] == "ekf"
+    assert home_z == pytest.approx(0.140, abs=0.01)  # the ground, as the estimate has it at arming
+    assert steps[-1] == pytest.approx(home_z, abs=0.01)  # the paper's 0 m end, up from home
+    assert result.saturation_fraction < 0.002
+    assert result.rmse_position == pytest.approx(0.0194, rel=0.02)  # deterministic (seed 1)
