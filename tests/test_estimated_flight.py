@@ -42,7 +42,7 @@ def test_the_default_flight_on_the_estimator_aligns_flies_lands_and_both_sides_a
     assert fc["saturation_fraction"] <= 0.01
 
 
-PINNED = {"rmse": 0.08276, "h": 0.0440, "v": 0.1018, "tilt": 0.949}  # measured 2026-12-18, defaults, seed 0
+PINNED = {"rmse": 0.08293, "h": 0.0506, "v": 0.1018, "tilt": 0.825}  # measured 2026-12-18, defaults, seed 0
 
 
 def test_an_airborne_simulator_is_said_to_be_not_at_rest_and_flightctl_stays_disarmed(tmp_path):

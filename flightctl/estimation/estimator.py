@@ -58,6 +58,7 @@ FAKE_POS_GATE = 3.0
 RATIO_SMOOTHING = 0.1            # low pass of the innovation test ratios (per fusion)
 MAX_SPEED = 100.0                # m/s: beyond it the filter has diverged
 MAG_MIN_HORIZONTAL_GAUSS = 0.02  # weaker horizontal field: no heading from it
+MAG_INCLINATION_LP = 0.01        # per fused sample: the heading row's tan(inclination), low-passed
 # variance limits of PX4's constrainStateVariances
 VAR_LIMITS = ((TH, 3, 1e-9, 1.0), (VEL, 3, 1e-6, 1e6), (POS, 3, 1e-6, 1e6), (BG, 3, 1e-12, 1.0),
               (BA, 3, 1e-9, 1.0), (HB, 1, 1e-6, 1e6))
@@ -124,6 +125,7 @@ class Estimator:
         self._zg_dt = 0.0
         self._fake_pos = None
         self._t_fake = 0
+        self._tan_inclination = None  # the field's, as measured, low-passed (_mag_heading_row)
         self._ratio = {"gps_pos": 0.0, "gps_vel": 0.0, "gps_hgt": 0.0, "baro": 0.0, "mag": 0.0}
         self.last_gps_fusion = None   # (validity time, filter time) of the last fused fix
         self._diag = [0.0] * N_STATES
@@ -561,7 +563,17 @@ class Estimator:
         vehicle; the row still gives the heading its true uncertainty and its correlation with the
         tilt, through which GPS velocity corrects the heading in flight.  (Measured on the synthetic
         flight, tests/test_estimation.py: heading p95 1.7-2.3 deg against 3.1-3.6 deg with a
-        yaw-only row, on the seeds whose accelerometer bias is largest.)"""
+        yaw-only row, on the seeds whose accelerometer bias is largest.)
+
+        The row is the field's expected one: its horizontal direction the declination d, tan(I) the
+        measured one low-passed, never this sample's own horizontal components.  Those carry the
+        noise that makes the innovation, and a row that is built from them correlates with it: the
+        update then has a mean, not zero.  The term -tan(I) sin(d) dtheta_E became
+        -m_D m_E / |m_h|^2, with m_E noisy in the same way as the heading.  On white magnetometer
+        noise alone, 3 mgauss (sim_bridge --sensors raw-gz), that bias walked the pitch-gyro
+        bias to -1.3e-4 rad/s, and the x accelerometer bias to -0.07 m/s^2 in 60 s, with both of
+        them zero in truth: a tilt error of 0.44 deg that grew as long as the flight lasted (EKF2
+        0.04 deg on the same sensors)."""
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.ekf.R
         mn = r00 * m[0] + r01 * m[1] + r02 * m[2]
         me = r10 * m[0] + r11 * m[1] + r12 * m[2]
@@ -569,8 +581,11 @@ class Estimator:
         bh2 = mn * mn + me * me
         if bh2 < MAG_MIN_HORIZONTAL_GAUSS ** 2:
             return None
-        k = md / bh2
-        return (-k * mn, -k * me, 1.0), math.atan2(me, mn)
+        tan_i = md / math.sqrt(bh2)
+        lp = self._tan_inclination
+        self._tan_inclination = lp = tan_i if lp is None else lp + MAG_INCLINATION_LP * (tan_i - lp)
+        d = self.cfg.declination
+        return (-lp * math.cos(d), -lp * math.sin(d), 1.0), math.atan2(me, mn)
 
     # ---- at rest and without aiding ----------------------------------------------------------
     def _zero_updates(self, td: int, e, rest: bool) -> None:
