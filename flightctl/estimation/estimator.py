@@ -562,8 +562,9 @@ class Estimator:
         (PX4's update_tilt = false): a magnetic disturbance or a wrong declination must not tilt the
         vehicle; the row still gives the heading its true uncertainty and its correlation with the
         tilt, through which GPS velocity corrects the heading in flight.  (Measured on the synthetic
-        flight, tests/test_estimation.py: heading p95 1.7-2.3 deg against 3.1-3.6 deg with a
-        yaw-only row, on the seeds whose accelerometer bias is largest.)
+        flight at constant heading, tests/test_estimation.py's realistic(), seeds 1-3: heading p95
+        2.40 / 4.24 / 0.82 deg against 3.14 / 4.85 / 1.21 deg with a yaw-only row; tilt 1.51 /
+        2.69 / 0.62 against 2.15 / 2.76 / 0.62 deg.)
 
         The row is the field's expected one: its horizontal direction the declination d, tan(I) the
         measured one low-passed, never this sample's own horizontal components.  Those carry the
