@@ -95,7 +95,7 @@ class RawSpec:
 #   accel 70 ug/sqrt(Hz) = 6.9e-4 m/s^2/sqrt(Hz); the random walks and turn-on biases a quarter of
 #   the ADIS-derived ones) and the same GPS error at 10 Hz with a third of the velocity noise.
 #  raw-gz: the IMU, barometer and magnetometer PX4 simulates since 2025 (PX4-gazebo-models' x500,
-#   commits 1a73e1f and 23170a9 of 2025-02-25, PX4's default simulator since v1.14; Gazebo Classic
+#   commits 1a73e1f and 23170a9 of 2025-02-25, the newer Gazebo's model; Gazebo Classic
 #   dropped its biases too, sitl_gazebo-classic #1065 of 2025-03-06, "the random walk causes very
 #   poor altitude hold"): white noise only, no turn-on bias and no random walk.  gz's figures are
 #   per-sample standard deviations, so the densities here are those times sqrt(dt): IIM42653 gyro
