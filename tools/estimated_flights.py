@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Flights on flightctl's own estimate against the same flights on the truth, in process.
 
-On sim_bridge's raw sensors (``--sensors raw``: Gazebo's iris IMU with turn-on biases, barometer,
-magnetometer, GPS at 5 Hz arriving 120 ms late) the flight loop flies on its estimator
+On sim_bridge's raw sensors (``--sensors raw``, the default: Gazebo Classic's iris IMU with
+turn-on biases as PX4 v1.15 simulates it, barometer, magnetometer, GPS at 5 Hz arriving 120 ms
+late; ``--sensors raw-gz``: today's Gazebo, white noise and no IMU bias) the flight loop flies on its estimator
 (EST_SOURCE ekf) from a ground start: it aligns at rest, waits for its GPS checks, arms, takes
 off, flies the mission and lands.  The same scenario is flown on the truth (the perfect-sensor
 ODOMETRY: what the paper's figures fly on).  For each scenario and seed the table gives the
