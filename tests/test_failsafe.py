@@ -294,13 +294,16 @@ def test_sim_bridge_zeroes_the_motors_when_flightctl_is_killed(tmp_path):
 def test_flightctl_reports_a_crashed_bundled_simulator_and_exits_4(tmp_path):
     summary = tmp_path / "fc.json"
     with process(["flightctl.cli", "--est", "odometry", "--udp", str(free_port()), "--with-sim", "--lockstep", "--gcs", "0", "--quiet",
-                  "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--summary-json", str(summary)],
+                  "--params", str(PAPER), "--sim-params", str(SIM_PAPER), "--summary-json", str(summary),
+                  # a hover long enough to be in the air when the emulator dies (the paper's flight
+                  # ends in under 3 s of lockstep on a fast machine)
+                  "--mission", "hover", "--duration", "600"],
                  tmp_path, "fc") as fc:
         deadline = time.monotonic() + 30
         while not _children(fc.pid) or not (tmp_path / "fc.err").exists():
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        time.sleep(3.0)  # flying
+        time.sleep(1.5)  # flying
         [sim_pid] = _children(fc.pid)
         os.kill(sim_pid, signal.SIGKILL)
         killed = time.monotonic()
