@@ -21,11 +21,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from flightctl.constants import GRAVITY_MPS2
+from flightctl.constants import GRAVITY_MPS2, POSITION_LIMIT_M
 from flightctl.control.types import measurement_problem
 from flightctl.geometry import motor_curve_from_params
 
-POSITION_LIMIT_M = 1.0e5      # farther from the local origin than any flight of this vehicle
 VELOCITY_LIMIT_MPS = 100.0    # faster than any flight of this vehicle
 _P2, _V2 = POSITION_LIMIT_M ** 2, VELOCITY_LIMIT_MPS ** 2  # the checks compare squares (a NaN fails them)
 REASONS = ("non_finite", "unsupported_frame", "quaternion", "rate_range", "position_range",

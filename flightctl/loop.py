@@ -47,11 +47,12 @@ from flightctl.guards import SampleGuard, guarded_step, hover_commands
 from flightctl.land_detector import LandDetector
 from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
-from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_s, Shifted, Truncated,
+from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_s, Shifted, Translated, Truncated,
                                 resolve_at_start, takeoff_trajectory)
 from flightctl.modes import (Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
                              level_and_still, parameter_problems)
 from flightctl.sensor_input import SensorSample, TruthSample
+from flightctl.trajectory import Envelope
 from flightctl.state_source import TruthScore, make_source
 
 VEHICLE_WAIT_S = 15.0       # how long to wait for the vehicle at start
@@ -66,6 +67,7 @@ NOT_AT_REST_WARN_US = 2_000_000   # the estimator unaligned and the vehicle movi
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
             Mode.HOLD: mavlink.MAV_SEVERITY_WARNING}
 ZERO4 = [0.0, 0.0, 0.0, 0.0]
+LANDING_PHASE_M = 0.5  # a mission that ends on the ground is landing once its reference is this low (m, up from home)
 STEP_KIND = {"ekf": "sensors", "odometry": "odometry", "truth": "truth"}
 
 
@@ -120,6 +122,7 @@ class FlightLoop:
             if hasattr(observer, "truth_score"):
                 observer.truth_score = self.truth_score
         self.unanswered_without_state = 0           # sensor samples answered before a state existed
+        self.refused_answered = 0                   # refused state samples answered (last or failsafe command)
         self._moving_since_us = None                # the estimator unaligned and the vehicle not at rest
         self._warned_not_at_rest = False
         self._origin_sent = None                    # the local origin last told the vehicle (GPS_GLOBAL_ORIGIN)
@@ -132,7 +135,8 @@ class FlightLoop:
         self.t0_usec: int | None = None
         self.last_time_usec: int | None = None
         self.sum_sq_position = self.sum_sq_xi = 0.0
-        self.saturated_steps = 0
+        self.saturated_steps = 0                    # scored steps in the air (not grounded) with a rotor at its limit
+        self.grounded = True                        # the last step was on the ground (the freeze rule of _act)
         self.scored_steps = 0            # steps of the planned flight (TAKEOFF, MISSION): the RMSE's
         self.max_position_error = 0.0
         self.numeric_resets = self.commands_clamped = self.failsafe_commands = 0
@@ -146,6 +150,9 @@ class FlightLoop:
         self.failsafe_reaction_s: float | None = None
         self._start_clock = self._clock()
         self._last_state_clock: float | None = None
+        self._last_sample_clock: float | None = None  # of any sample, usable or not (FS_LOST_T: the vehicle gone)
+        self._last_commands = ZERO4       # the last rotor commands sent: repeated for a refused sample
+        self._failsafe_since_usec = None  # the sample time the failsafe's answers to refused samples began
         self._state_lost = False
         self._lost_since = 0.0
         self._failsafe_since = self._next_failsafe_s = None
@@ -234,7 +241,8 @@ class FlightLoop:
                 self._mission_trajectory = Shifted(self._mission_trajectory, t - self._hold_start)
             elif new is Mode.TAKEOFF:
                 self.home_z = here[2]  # PX4's home: the mission's heights are up from it
-                self._mission_trajectory, climb_s = takeoff_trajectory(self.mission, here, t)
+                self._mission_trajectory, climb_s = takeoff_trajectory(self.mission, here, t,
+                                                                       Envelope.from_params(self.params))
                 self._takeoff_end = t + climb_s
                 self._liftoff_z = here[2] + LIFTOFF_CLIMB_M  # adaptation waits until it is off the ground
             elif old is Mode.DISARMED:  # an airborne start
@@ -255,6 +263,7 @@ class FlightLoop:
                 self.controller.reset()  # its observer is stale after the gap
         elif new is Mode.FAILSAFE:
             self._failsafe_since = self._next_failsafe_s = self._clock()
+            self._failsafe_since_usec = None
         elif new is Mode.DISARMED:
             if self.controller is not None:
                 self.controller.reset()
@@ -288,13 +297,56 @@ class FlightLoop:
         simulator still gets its answer (lockstep waits for it): motors off when disarmed, equal
         rotor commands at hover (failsafe: its thrust) when armed."""
         self.unanswered_without_state += 1
+        self._last_sample_clock = self._clock()
         self._watch_alignment(time_usec)
         if not self.modes.armed:
             commands = ZERO4
         else:
-            fraction = 1.0 if not self.modes.in_failsafe else float(self.params["FS_DESC_THR"])
-            commands = hover_commands(self.params, fraction)
+            self._watch_state_age(time_usec)
+            commands = (self._failsafe_commands(time_usec) if self.modes.in_failsafe
+                        else hover_commands(self.params, 1.0))
         self.transport.send_command(time_usec, commands, self.modes.armed)
+
+    def _answer_refused(self, sample) -> None:
+        """A state sample the guard refused (README "Guards") still gets its answer, as a sample
+        without state does (lockstep waits for it): motors off when disarmed, the last command
+        repeated when armed, the failsafe's commands once the state has been missing for
+        FS_STATE_T.  That time is also counted on the samples' own clock: in lockstep a stream of
+        refused samples runs far faster than the wall clock the watchdogs read."""
+        time_usec = sample.time_usec
+        last = self.last_time_usec
+        if last is not None and time_usec <= last:
+            return  # not newer than the last one answered: stale, counted by the transport
+        self._last_sample_clock = self._clock()
+        if not self.modes.armed:
+            commands = ZERO4
+        else:
+            self._watch_state_age(time_usec)
+            commands = self._failsafe_commands(time_usec) if self.modes.in_failsafe else self._last_commands
+        self.refused_answered += 1
+        self.transport.send_command(time_usec, commands, self.modes.armed)
+
+    def _watch_state_age(self, time_usec: int) -> None:
+        """The state watchdog (FS_STATE_T) on the samples' clock: the time since the last sample
+        acted on, while samples without a usable state keep arriving."""
+        last = self.last_time_usec
+        if last is None or self._state_lost:
+            return
+        age = (time_usec - last) * 1e-6
+        if age > self.params["FS_STATE_T"]:
+            self._lose_state(self._clock(), age)
+
+    def _failsafe_commands(self, time_usec: int):
+        """Equal rotor commands at hover thrust for FS_HOLD_T of sample time, then FS_DESC_THR of
+        it (as :meth:`_failsafe_tick` on the wall clock)."""
+        p = self.params
+        if self._failsafe_since_usec is None:
+            self._failsafe_since_usec = time_usec
+        hold_s = 0.0 if int(p["FS_STATE_ACT"]) == 1 else p["FS_HOLD_T"]
+        held = (time_usec - self._failsafe_since_usec) * 1e-6 < hold_s
+        commands = hover_commands(p, 1.0 if held else float(p["FS_DESC_THR"]))
+        self._last_commands = commands
+        return commands
 
     def _watch_alignment(self, time_usec: int) -> None:
         """Say once, loudly, when the estimator cannot align because the vehicle is not at rest
@@ -318,7 +370,10 @@ class FlightLoop:
         """The newest sample the guard accepts (each is checked in order, as each is the
         'previous accepted' of the next); older accepted ones are skipped, and counted."""
         if len(samples) == 1:  # the common case
-            return None if self.guard.check(samples[0][0]) else samples[0]
+            if not self.guard.check(samples[0][0]):
+                return samples[0]
+            self._answer_refused(samples[0][0])
+            return None
         newest = None
         for sample, t_ns in samples:
             if self.guard.check(sample):
@@ -326,6 +381,8 @@ class FlightLoop:
             if newest is not None:
                 self.stats.skipped_samples += 1
             newest = (sample, t_ns)
+        if newest is None:
+            self._answer_refused(samples[-1][0])
         return newest
 
     def _act(self, sample, received_ns: int) -> None:
@@ -364,6 +421,9 @@ class FlightLoop:
         # before the liftoff the ground holds the vehicle, in the takeoff or in a mission that climbs itself:
         # its reaction is no disturbance to learn
         freeze = land.state.maybe_landed or not modes.flying or liftoff_z is not None
+        # and from the land detector's ground contact a rotor at its limit is no saturation: on the
+        # ground the rotors wind down (the summary's and FLT_SAT_MAX's count is of steps in the air)
+        self.grounded = grounded = freeze or land.state.ground_contact
         out, commands, flags = guarded_step(self.controller, measurement, reference, dt, freeze, self.params)
         if self._delay_s:
             end = time.perf_counter() + self._delay_s
@@ -379,7 +439,14 @@ class FlightLoop:
             commands = ZERO4
         # the land detector on this step's state and command (PX4 runs it on the thrust setpoint)
         was_landed = land.state.landed
-        landed = land.update(t, modes.armed, measurement, land.total_thrust(commands), reference.velocity[2]).landed
+        climb = reference.velocity[2]
+        if (self._mission_ends_on_ground and flown_mode is Mode.MISSION and liftoff_z is None
+                and reference.position[2] - self.home_z <= LANDING_PHASE_M):
+            # the plan's landing: its reference has reached the ground and comes to rest there, but a
+            # vehicle on its legs, or on an estimate a few cm off, is still descending to it, as a
+            # PX4 mission's NAV_LAND descends until the land detector says landed
+            climb = min(climb, -float(self.params["MPC_LAND_SPEED"]))
+        landed = land.update(t, modes.armed, measurement, land.total_thrust(commands), climb).landed
         if landed and not was_landed:
             self._landed_since = t
         elif not landed:
@@ -403,6 +470,7 @@ class FlightLoop:
             if origin is not None:
                 transport.send_origin(origin)
         transport.send_step(time_usec, reference, commands, modes.armed, scored)
+        self._last_commands = commands
         if timed:
             sent_ns = transport.now_ns()
             realtime = transport.realtime
@@ -427,7 +495,7 @@ class FlightLoop:
             e0, e1, e2, e3 = xi[0] - xi_des[0], xi[1] - xi_des[1], xi[2] - xi_des[2], xi[3] - xi_des[3]
             self.sum_sq_xi += e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
             self.scored_steps += 1
-            if out.saturated:
+            if out.saturated and not grounded:
                 self.saturated_steps += 1
         self.last_output = out
         if self.observers:
@@ -446,18 +514,33 @@ class FlightLoop:
                 print(f"flightctl: t = {t:5.1f} s  {modes.mode}  position error {math.dist(p, r):.3f} m",
                       file=sys.stderr, flush=True)
 
+    def _fly_from_here(self, position) -> None:
+        """An airborne start on the truth, whose local origin is the first sample (PX4's too):
+        the vehicle reads (0, 0, 0) wherever the simulator put it, so the mission is moved to
+        begin where it is, as an airborne start on ODOMETRY does in the simulator's frame."""
+        inner = self.mission.mission if self._mission_truncated else self.mission
+        start = inner.sample(0.0).position
+        offset = tuple(p - q for p, q in zip(position, start))
+        moved = Translated(inner, offset)
+        self.mission = Truncated(moved, self.mission.duration) if self._mission_truncated else moved
+        self._event("airborne start on the truth (its origin is the first sample): the mission is flown from "
+                    f"where the vehicle is, moved by ({offset[0]:.2f}, {offset[1]:.2f}, {offset[2]:.2f}) m",
+                    mavlink.MAV_SEVERITY_NOTICE)
+
     def _start(self, sample) -> None:
         """First sample: an airborne start is armed in flight by design; a ground start arms (with
         the checks) and takes off unless LoopOptions.auto_arm is off."""
         self.source = sample.source
         position = sample.measurement.position
         self.mission = resolve_at_start(self.mission, position)
-        self.trajectory = self.mission
         end = self.mission.sample(self.mission.duration).position
         self._mission_ends_on_ground = end[2] <= ENDS_ON_GROUND_M  # the plan lands: its end is a landing
         self._mission_truncated = isinstance(self.mission, Truncated)
-        self.controller = self.controller_factory(self.params)
         airborne = is_airborne_start(sample.measurement)
+        if airborne and self.state_source.name == "truth":
+            self._fly_from_here(position)
+        self.trajectory = self.mission
+        self.controller = self.controller_factory(self.params)
         if airborne:
             self.land.reset(landed=False)
             self._landed_since = None
@@ -630,14 +713,13 @@ class FlightLoop:
             return
         age = now - self._last_state_clock
         if age > p["FS_STATE_T"] and not self._state_lost:
-            self._state_lost, self._lost_since = True, self._last_state_clock
-            self._event(f"no state sample for {age:.3f} s (FS_STATE_T {p['FS_STATE_T']:g} s)", mavlink.MAV_SEVERITY_CRITICAL)
-            self.guard.reset()
-            self.modes.on_state_lost(self._facts(now=now), int(p["FS_STATE_ACT"]))
+            self._lose_state(now, age)
         if self.modes.in_failsafe:
             self._failsafe_tick(now)
-        if age > p["FS_LOST_T"]:
-            self._finish("vehicle_lost", f"no state sample for {age:.1f} s (FS_LOST_T): vehicle lost")
+        # lost: no sample at all (samples without a usable state keep the failsafe's descent going)
+        silent = now - max(self._last_state_clock, self._last_sample_clock or -math.inf)
+        if silent > p["FS_LOST_T"]:
+            self._finish("vehicle_lost", f"no sample for {silent:.1f} s (FS_LOST_T): vehicle lost")
         elif now >= self._next_alive_s:
             self._next_alive_s = now + ALIVE_CHECK_S
             gone = self.transport.vehicle_gone()
@@ -651,6 +733,14 @@ class FlightLoop:
                 self.gcs.release()
                 self.modes.on_gcs_lost(int(p["FS_GCS_ACT"]))
 
+    def _lose_state(self, now: float, age_s: float) -> None:
+        p = self.params
+        self._state_lost, self._lost_since = True, self._last_state_clock
+        self._event(f"no usable state sample for {age_s:.3f} s (FS_STATE_T {p['FS_STATE_T']:g} s)",
+                    mavlink.MAV_SEVERITY_CRITICAL)
+        self.guard.reset()
+        self.modes.on_state_lost(self._facts(now=now), int(p["FS_STATE_ACT"]))
+
     def _failsafe_tick(self, now: float) -> None:
         """Equal rotor commands at hover thrust for FS_HOLD_T, then the descent thrust."""
         if now < self._next_failsafe_s:
@@ -663,7 +753,8 @@ class FlightLoop:
         fraction = 1.0 if now - self._failsafe_since < hold_s else float(p["FS_DESC_THR"])
         # stamped with the last sample's time: a real-time simulator applies the newest command and
         # takes the next sample's answer after it; a lockstep one, waiting for that answer, ignores it
-        self.transport.send_command(self.last_time_usec, hover_commands(p, fraction), self.armed)
+        self._last_commands = commands = hover_commands(p, fraction)
+        self.transport.send_command(self.last_time_usec, commands, self.armed)
         self.failsafe_commands += 1
 
     def _finish(self, end: str, message: str = "") -> None:
@@ -796,8 +887,12 @@ class FlightLoop:
             "truth": truth,
             "estimator": self.state_source.status() or None,
             "unanswered_without_state": self.unanswered_without_state,
+            "refused_answered": self.refused_answered,
             "rmse_xi": math.sqrt(self.sum_sq_xi / n) if n else None,
-            "max_position_error": math.sqrt(self.max_position_error) if n else None,
+            # on the same basis as rmse_position (FLT_ERR_MAX judges the flown one: all a vehicle knows)
+            "max_position_error": (truth["max_position_error"] if estimated and truth and truth["scored_steps"]
+                                   else (math.sqrt(self.max_position_error) if n else None)),
+            "max_position_error_flown": math.sqrt(self.max_position_error) if n else None,
             "scored_steps": n,
             "limit_problems": self.limit_problems(),
             "duration_s": 0.0 if self.last_time_usec is None else (self.last_time_usec - self.t0_usec) * 1e-6,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 from flightctl.control.types import Reference
-from flightctl.trajectory import Hover, Step, Waypoints
+from flightctl.trajectory import Hover, Step, Waypoints, leg_time
 
 TAKEOFF_TIME_S = 8.0        # ground start: climb to the mission's first point in this time
 OWN_TAKEOFF_M = 0.5         # a mission whose first point is at most this far above the vehicle takes off itself
@@ -66,6 +66,22 @@ class AboveHome:
         r = self.mission.sample(t)
         x, y, z = r.position
         return Reference((x, y, z + self.home_z), r.velocity, r.acceleration, r.jerk, r.snap, r.yaw,
+                         r.yaw_rate, r.yaw_acceleration)
+
+
+class Translated:
+    """``mission`` moved by ``offset`` (x, y, z, m): an airborne start on a state whose local
+    origin is the vehicle's first position (the truth: PX4 too takes its first HIL_STATE_QUATERNION
+    as the origin) flies the mission from where the vehicle is."""
+
+    def __init__(self, mission, offset):
+        self.mission, self.offset = mission, tuple(float(v) for v in offset)
+        self.duration = mission.duration
+
+    def sample(self, t: float):
+        r = self.mission.sample(t)
+        (x, y, z), (dx, dy, dz) = r.position, self.offset
+        return Reference((x + dx, y + dy, z + dz), r.velocity, r.acceleration, r.jerk, r.snap, r.yaw,
                          r.yaw_rate, r.yaw_acceleration)
 
 
@@ -144,23 +160,29 @@ def resolve_at_start(mission, position):
     return mission
 
 
-def takeoff_time(mission, ground_position) -> float:
+def takeoff_time(mission, ground_position, envelope=None) -> float:
     """How long the climb to the mission's first point takes from ``ground_position``: 0 when
     that point is on the ground (at most OWN_TAKEOFF_M above the vehicle: the mission climbs
     itself, as a CSV that starts at 0 m does; a climb 'to the ground' would hold the vehicle
-    pressed on it with hover thrust, where nothing can follow the controller)."""
+    pressed on it with hover thrust, where nothing can follow the controller); else
+    TAKEOFF_TIME_S, or longer for a first point that the climb could not reach in it within
+    ``envelope`` (trajectory.Envelope: the MPC_ limits a mission's own legs are held to)."""
     first = mission.sample(0.0).position
-    return 0.0 if first[2] - ground_position[2] <= OWN_TAKEOFF_M else TAKEOFF_TIME_S
+    if first[2] - ground_position[2] <= OWN_TAKEOFF_M:
+        return 0.0
+    if envelope is None:
+        return TAKEOFF_TIME_S
+    return max(TAKEOFF_TIME_S, leg_time(tuple(ground_position), tuple(first), envelope.xy_vel_max, envelope))
 
 
-def takeoff_trajectory(mission, ground_position, t_start: float):
+def takeoff_trajectory(mission, ground_position, t_start: float, envelope=None):
     """(The climb from ``ground_position`` to the mission, then the mission, from loop time
     ``t_start``; the climb's duration).  The mission is flown up from home, the height of
     ``ground_position`` (:class:`AboveHome`).  A Truncated (--duration) limit counts the takeoff too."""
     inner = mission.mission if isinstance(mission, Truncated) else mission
     if ground_position[2] != 0.0:
         inner = AboveHome(inner, ground_position[2])
-    climb_s = takeoff_time(inner, ground_position)
+    climb_s = takeoff_time(inner, ground_position, envelope)
     flight = TakeoffThen(inner, ground_position, climb_s) if climb_s else inner
     if isinstance(mission, Truncated):
         flight = Truncated(flight, mission.duration)

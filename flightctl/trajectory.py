@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from os import PathLike
 from typing import Sequence
 
-from flightctl.constants import GRAVITY_MPS2
+from flightctl.constants import GRAVITY_MPS2, POSITION_LIMIT_M
 from flightctl.control.types import Reference, Vec3
 from flightctl.control.types import at_rest as _at_rest
 
@@ -162,10 +162,13 @@ class Waypoints(_Trajectory):
                 raise ValueError(f"times must be strictly increasing: times[{i}] = "
                                  f"{times_s[i]} after {times_s[i - 1]}")
         self.points: tuple[Vec3, ...] = tuple(_vec3(f"positions[{i}]", p) for i, p in enumerate(positions))
+        self.labels = tuple(labels) if labels is not None else tuple(f"waypoint {i + 1}" for i in range(len(times_s)))
+        for label, p in zip(self.labels, self.points):  # what the state guard would refuse (flightctl.guards)
+            if max(map(abs, p)) > POSITION_LIMIT_M:
+                raise ValueError(f"{label}: position {p} is farther than {POSITION_LIMIT_M / 1e3:g} km from home")
         yaw_rad = [0.0] * len(times_s) if yaws is None else [_finite(f"yaws[{i}]", y) for i, y in enumerate(yaws)]
         for i in range(1, len(yaw_rad)):  # unwrapped: each leg turns the short way
             yaw_rad[i] = yaw_rad[i - 1] + math.remainder(yaw_rad[i] - yaw_rad[i - 1], math.tau)
-        self.labels = tuple(labels) if labels is not None else tuple(f"waypoint {i + 1}" for i in range(len(times_s)))
         self.times: tuple[float, ...] = tuple(times_s)
         self.yaws = tuple(yaw_rad)
         self.duration = times_s[-1]
@@ -281,7 +284,11 @@ def load_waypoint_csv(path: str | PathLike) -> Waypoints:
     name, header = str(path), None
     times, positions, yaws, labels = [], [], [], []
     with open(path, encoding="utf-8-sig") as file:
-        for line_number, line in enumerate(file, 1):
+        try:
+            lines = list(file)
+        except UnicodeDecodeError:
+            raise ValueError(f"{name}: not a text file (UTF-8 expected)") from None
+        for line_number, line in enumerate(lines, 1):
             text = line.strip()
             if not text or text.startswith("#"):
                 continue
@@ -314,8 +321,8 @@ def load_waypoint_csv(path: str | PathLike) -> Waypoints:
         raise ValueError(f"{name}: needs at least 2 waypoints, got {len(times)}")
     try:
         return Waypoints(times, positions, yaws if len(header) == 5 else None, labels=labels)
-    except ValueError as error:
-        raise ValueError(f"{name}: {error}") from None
+    except ValueError as error:  # named by its line already, or by the file
+        raise ValueError(str(error) if str(error).startswith(name) else f"{name}: {error}") from None
 
 
 def north_west_m(lat_deg: float, lon_deg: float, home_lat_deg: float,

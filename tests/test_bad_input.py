@@ -45,7 +45,7 @@ def scratch(tmp_path: Path) -> Path:
     (d / "empty.params").write_text("")
     (d / "columns.params").write_text("1\t1\tNDO_K1_Z\t3.0\n")
     (d / "below.csv").write_text("t,x,y,z\n0,0,0,-2\n5,0,0,-2\n")
-    (d / "fast.csv").write_text("t,x,y,z\n0,0,0,1\n5,1000000,0,1\n")
+    (d / "fast.csv").write_text("t,x,y,z\n0,0,0,1\n5,50000,0,1\n")
     (d / "bad.plan").write_text("{bad")
     (d / "bad.toml").write_text("[campaign]\nseed = \n")
     (d / "open.key").write_bytes(os.urandom(32))

@@ -563,3 +563,46 @@ def test_the_land_detector_trusts_a_still_height_over_a_biased_vertical_velocity
         assert land.height_rate == pytest.approx(height_rate, rel=1e-6)
     land.height_rate = math.nan  # a non-finite rate restarts from the velocity at the next step
     assert land._update_height_rate(2.0, 0.2, -0.3) == -0.3
+
+
+def _refuse_rates(first: int, count: int):
+    """A corrupt() for fly(): samples first .. first + count - 1 carry a body rate beyond the gyro
+    range instead of their own (every state of the burst refused, as a tumbling or broken IMU)."""
+    def corrupt(k, msgs):
+        if first <= k < first + count:
+            bad = copy.copy(odometry_of(msgs))
+            bad.rollspeed = 50.0
+            msgs = [bad if m.get_type() == "ODOMETRY" else m for m in msgs]
+        return msgs
+    return corrupt
+
+
+def test_a_refused_sample_is_answered_with_the_last_command_so_lockstep_never_stalls():
+    """Lockstep waits for the answer to every sample: a refused one gets the last command again
+    (README, "Where we depart"), so the simulation steps on and the flight goes on as before."""
+    loop, vehicle, _, summary = fly(corrupt=_refuse_rates(100, 50), steps=300)
+    answers = {t: (controls, mode) for t, controls, mode in vehicle.commands}
+    assert all(k * PERIOD_US in answers for k in range(300 - 1))  # every sample answered, the refused ones too
+    before = answers[99 * PERIOD_US][0]
+    assert all(answers[k * PERIOD_US][0] == before for k in range(100, 150))  # the last command, repeated
+    assert summary["refused_answered"] == 50 and summary["rejected_samples"]["rate_range"] == 50
+    assert Mode.FAILSAFE not in [new for _, new, _ in loop.modes.history]  # 0.2 s: no state loss
+    assert summary["steps"] == 250
+
+
+def test_refused_samples_for_fs_state_t_of_sample_time_start_the_failsafe_and_never_cut_the_motors():
+    """1.5 s of refused samples in lockstep (far less on the wall clock): the state watchdog
+    counts them on the samples' own clock, so the failsafe starts after FS_STATE_T (1 s) of them,
+    each answered with equal rotor commands at hover thrust (the failsafe's), never zero while
+    armed; when the state comes back the vehicle lands."""
+    p = paper_params()
+    loop, vehicle, _, summary = fly(corrupt=_refuse_rates(100, 375), steps=700)
+    answers = {t: controls for t, controls, mode in vehicle.commands if mode & 128}
+    history = [(old, new) for old, new, _ in loop.modes.history]
+    assert (Mode.MISSION, Mode.FAILSAFE) in history and (Mode.FAILSAFE, Mode.LAND) in history
+    lost_at = next(k for k in range(100, 475) if len(set(answers[k * PERIOD_US])) == 1)
+    assert lost_at - 100 == pytest.approx(p["FS_STATE_T"] * RATE_HZ, abs=2)  # after FS_STATE_T of sample time
+    hover = hover_commands(p)
+    assert all(answers[k * PERIOD_US] == pytest.approx(hover, rel=1e-6) for k in range(lost_at, 475))
+    assert all(max(controls) > 0.0 for controls in answers.values())  # armed: never all rotors at zero
+    assert summary["end"] == "link_closed" and summary["refused_answered"] == 375

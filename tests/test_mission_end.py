@@ -172,3 +172,53 @@ def test_a_mission_flies_up_from_home_where_the_estimators_origin_is_not_the_gro
     assert e["vertical_p95_m"] == pytest.approx(0.0172, rel=0.05)
     assert e["tilt_p95_deg"] == pytest.approx(0.046, rel=0.05)
     assert e["heading_p95_deg"] == pytest.approx(0.160, rel=0.05)
+
+
+def test_the_climb_to_a_high_first_point_gets_the_time_the_envelope_needs():
+    """A ground start climbs to the mission's first point in TAKEOFF_TIME_S (8 s), or longer when
+    that climb would break the MPC_ limits every leg of a mission is held to (100 m: not 12 m/s)."""
+    from flightctl.missions import TAKEOFF_TIME_S, takeoff_time
+    from flightctl.trajectory import SIGMA_PEAKS, Envelope
+    envelope = Envelope.from_params(default_params().as_dict())
+    ground = (0.0, 0.0, 0.0)
+    assert takeoff_time(PaperTrajectory(), ground, envelope) == TAKEOFF_TIME_S  # its 8 m fit in 8 s
+    high = Hover((0.0, 0.0, 100.0), 10.0)
+    climb_s = takeoff_time(high, ground, envelope)
+    assert climb_s == pytest.approx(SIGMA_PEAKS[1] * 100.0 / envelope.z_vel_max_up)  # at MPC_Z_VEL_MAX_UP, peak
+    assert takeoff_time(high, ground) == TAKEOFF_TIME_S  # without an envelope: the fixed time
+
+
+def test_an_airborne_start_on_the_truth_flies_the_mission_from_where_the_vehicle_is(tmp_path):
+    """The truth's local origin is its first sample (PX4's too), so an airborne start reads
+    (0, 0, 0) eight metres up: the mission is moved to begin there, and the flight tracks it as
+    on ODOMETRY (HIL_STATE_QUATERNION's 1e-7 deg, about 1 cm, is the floor), not 8 m off."""
+    out = tmp_path / "fc.json"
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "truth", "--udp", str(free_port()), "--with-sim",
+                           "--lockstep", "--quiet", "--gcs", "0", "--duration", "10", "--summary-json", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(out.read_text())
+    assert [m[1] for m in s["mode_history"]] == ["mission", "land", "disarmed"] and s["end"] == "completed"
+    assert s["rmse_position"] == pytest.approx(0.00436, rel=0.05)  # measured 0.004360 (lockstep: deterministic)
+    assert s["max_position_error"] < 0.02
+    assert any("flown from where the vehicle is, moved by (-1.41, -0.00, -8.00) m" in e["text"] for e in s["events"])
+
+
+def test_a_csv_that_lands_on_raw_sensors_completes_its_landing_not_a_saturation_failure(tmp_path):
+    """The CSV's last point is on the ground; the estimate reads the ground about 0.1 m above home
+    (raw sensors, EKF2's defaults: the vertical drift of README "The estimator"), so the vehicle
+    touches down before its reference and the controller winds the rotors down to zero against
+    the ground.  Its landing phase tells the land detector that the plan descends (as a PX4
+    NAV_LAND does), and from ground contact on a rotor at zero is no saturation: the flight
+    completes (exit 0; before, 6.0 % "saturated" steps failed it on FLT_SAT_MAX, exit 6)."""
+    csv = tmp_path / "land.csv"
+    csv.write_text("t,x,y,z\n0,0,0,0\n8,0,0,2.5\n20,1,0,2.5\n30,1,0,0\n")
+    out = tmp_path / "fc.json"
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+                           "--quiet", "--gcs", "0", "--mission", str(csv), "--summary-json", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(out.read_text())
+    assert [m[1] for m in s["mode_history"]][-2:] == ["land", "disarmed"] and s["end"] == "completed"
+    assert s["saturation_fraction"] == pytest.approx(0.00693, rel=0.05)  # measured 0.6934 % (lockstep: deterministic)
+    assert s["rmse_position"] == pytest.approx(0.07329, rel=0.02)

@@ -192,8 +192,8 @@ def test_the_envelope_refuses_what_the_vehicle_cannot_fly_naming_the_leg(tmp_pat
     check_envelope(load_waypoint_csv(ok), Envelope())
     check_envelope(PaperTrajectory(), Envelope())  # the paper's mission fits, sampled
     far = tmp_path / "far.csv"
-    far.write_text("t,x,y,z\n0,0,0,1\n5,1000000,0,1\n")
-    with pytest.raises(ValueError, match=r"far.csv:2 to .*far.csv:3: peak horizontal speed 4.38e\+05 exceeds MPC_XY_VEL_MAX"):
+    far.write_text("t,x,y,z\n0,0,0,1\n5,50000,0,1\n")  # 50 km: within the 100 km a mission may reach
+    with pytest.raises(ValueError, match=r"far.csv:2 to .*far.csv:3: peak horizontal speed 2.19e\+04 exceeds MPC_XY_VEL_MAX"):
         check_envelope(load_waypoint_csv(far), Envelope())
     under = tmp_path / "under.csv"
     under.write_text("t,x,y,z\n0,0,0,1\n5,0,0,-3\n")
@@ -247,6 +247,7 @@ def test_csv_loader_reads_waypoints_and_yaw(tmp_path):
     ("time,north,west,up\n0,0,0,1\n", ":1:"),
     ("# nothing\n", "empty"),
     ("t,x,y,z\n0,0,0,1\n", "at least 2"),
+    ("t,x,y,z\n0,0,0,1e300\n8,0,0,1\n", ":2: position"),  # beyond the state guard's 100 km: refused, not flown
 ])
 def test_csv_loader_errors_name_file_and_line(tmp_path, text, where):
     file = tmp_path / "bad.csv"
@@ -254,6 +255,14 @@ def test_csv_loader_errors_name_file_and_line(tmp_path, text, where):
     with pytest.raises(ValueError, match="bad.csv") as error:
         load_waypoint_csv(file)
     assert where in str(error.value)
+    assert str(error.value).count("bad.csv") == 1
+
+
+def test_csv_loader_names_a_file_that_is_not_text(tmp_path):
+    file = tmp_path / "junk.csv"
+    file.write_bytes(bytes(range(128, 256)))
+    with pytest.raises(ValueError, match=r"junk.csv: not a text file"):
+        load_waypoint_csv(file)
 
 
 HOME = (47.0, 8.0, 488.0)

@@ -155,6 +155,7 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
                       LoopOptions(lockstep=True, rate_hz=rate, quiet=True, then=then),
                       observers=[score, *observers],
                       controller_factory=lambda params: make_controller(controller, params, px4_gains))
+    score.loop = loop  # its ``grounded``: a saturation on the ground does not count, as in flightctl's summary
     if state_source == "ekf":  # the flight's frame is the estimator's: its origin is its first good fix
         score.follow_origin(lambda: loop.state_source.origin)
     summary = loop.run()
@@ -172,6 +173,7 @@ class _TruthScore:
         self.max_sq_position = 0.0
         self.diverged = False
         self._last_thrusts = None
+        self.loop = None                 # the flight loop it observes (its ``grounded``)
         self.recorder = _Recorder(controller_params) if record else None
         self._local_origin = None        # a callable: the flight's local origin (frames.Home) or None yet
         self._offset = (0.0, 0.0, 0.0)   # that origin in the plant's frame (NWU, m); the home by default
@@ -212,7 +214,7 @@ class _TruthScore:
         psi = psi_des + math.remainder(psi - psi_des, _TWO_PI)
         e0, e1, e2, e3 = state[2] - xi_des[0], phi - xi_des[1], theta - xi_des[2], psi - psi_des
         self.sum_sq_xi += e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
-        if out.saturated:
+        if out.saturated and not self.loop.grounded:
             self.saturated += 1
         t0, t1, t2, t3 = out.thrusts
         last = self._last_thrusts
