@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"sensor/control rate (default {LOCKSTEP_RATE_HZ:g} in lockstep, LOOP_RATE_HZ otherwise)")
     ap.add_argument("--params", metavar="FILE", action="append", help="flightctl parameter file (.params, QGC"
                     " format); repeat to load several, in order (a vehicle, then a sensor profile)")
-    ap.add_argument("--mission", default="paper", help="paper (default); hover (hold where the vehicle is found, 10 s or --duration); step (1 m north from there); or a waypoint .csv / QGC .plan file")
+    ap.add_argument("--mission", default="paper", help="paper (default); hover (hold where the vehicle is found: a 10 s mission, then --then; --duration to stop); step (1 m north from there); or a waypoint .csv / QGC .plan file")
     ap.add_argument("--then", choices=("hold", "land"), default="hold",
                     help="when a mission ends in the air: hold at its last point (default, as PX4) or land")
     ap.add_argument("--duration", type=cli_args.positive, metavar="S", help="fly only the first S seconds of the mission, then land")
@@ -231,6 +231,14 @@ def prepare_flight(args):
         cli_args.check_output_dir("--log", args.log, fresh=True)
     if args.sim_params and not args.with_sim:
         raise UsageError("--sim-params needs --with-sim (it is the bundled sim_bridge's file)")
+    sim_args = [a for a in args.sim_args if a != "--"]
+    if sim_args and not args.with_sim:
+        raise UsageError(f"options after -- ({' '.join(sim_args)}) are the bundled sim_bridge's: they need --with-sim")
+    for own in ("--udp", "--tcp", "--lockstep", "--rate", "--signing-key", "--params"):
+        if any(a == own or a.startswith(own + "=") for a in sim_args):
+            instead = {"--params": "--sim-params"}.get(own, own)
+            raise UsageError(f"{own} after --: flightctl sets the bundled sim_bridge's {own} itself "
+                             f"(give flightctl's {instead})")
     if args.sim_params:  # sim_bridge checks its values when it starts (flightctl does not read them)
         cli_args.check_input_file("--sim-params", args.sim_params)
     params = default_params()
@@ -356,6 +364,12 @@ def fly(args) -> int:
         sim_failed = sim.failure() if sim is not None else None  # before we stop it ourselves
         if sim is not None:
             _stop(sim.proc, 0.0)  # it runs until we end it (--duration 0): SIGTERM, it prints its summary
+    if sim_failed and summary["steps"] == 0 and sim.proc.returncode == 2:
+        # it refused its options before any sample (a bad value after --, a bad --sim-params): bad
+        # input, said in its own words above; no flight happened, so no summary
+        print("flightctl: nothing flown: the bundled sim_bridge refused its options (above); exit status 2",
+              file=sys.stderr)
+        return 2
     print_summary(summary)
     if args.summary_json:
         cli_args.write_text_atomically(args.summary_json, json.dumps(summary, indent=2))

@@ -55,7 +55,10 @@ class ParamFileError(ParamError):
         self.path = os.fspath(path)
         self.errors = list(errors)
         lines = [f"{self.path}:{n}: {why}" for n, why in self.errors]
-        ValueError.__init__(self, f"{len(lines)} error(s), nothing applied:\n" + "\n".join(lines))
+        if len(lines) == 1:  # one line, as every other bad input
+            ValueError.__init__(self, f"{lines[0]} (nothing applied)")
+        else:
+            ValueError.__init__(self, f"{len(lines)} errors, nothing applied:\n" + "\n".join(lines))
 
 
 def f32(x: float) -> float:

@@ -271,11 +271,11 @@ def main(argv=None) -> int:
             from .gcs import SimParamPort
             gcs = SimParamPort(MavLink.udp_server(args.gcs, args.bind, source_system=SYSTEM_ID,
                                                   source_component=COMPONENT_ID), param_set)
-    except LinkError as exc:  # PortInUseError included: we never share a port
-        say(f"error: {exc}")
+    except LinkError as exc:  # PortInUseError included: we never share a port; a taken port or an
+        say(f"error: {exc}")   # address that cannot be bound is a bad option, as flightctl's --gcs is
         if gcs is None and "link" in locals():
             link.close()
-        return 1
+        return 2
     if key is not None:
         link.enable_signing(key, link_id=2)
         if gcs is not None:

@@ -46,6 +46,8 @@ def scratch(tmp_path: Path) -> Path:
     (d / "columns.params").write_text("1\t1\tNDO_K1_Z\t3.0\n")
     (d / "below.csv").write_text("t,x,y,z\n0,0,0,-2\n5,0,0,-2\n")
     (d / "fast.csv").write_text("t,x,y,z\n0,0,0,1\n5,50000,0,1\n")
+    (d / "huge.csv").write_text("t,x,y,z\n0,0,0,1e300\n8,0,0,1\n")
+    (d / "binary.csv").write_bytes(bytes(range(128, 256)))
     (d / "bad.plan").write_text("{bad")
     (d / "bad.toml").write_text("[campaign]\nseed = \n")
     (d / "open.key").write_bytes(os.urandom(32))

@@ -181,7 +181,7 @@ def test_port_taken_fails_at_once_with_a_clear_message(tmp_path, kind):
             taken.listen(1)
         port = taken.getsockname()[1]
         with sim_bridge(tmp_path, f"--{kind}", str(port), "--lockstep") as sim:
-            assert sim.wait() != 0
+            assert sim.wait() == 2  # a bad option: the port is not free
             _, err = sim.output()
     assert "already in use" in err and str(port) in err
 

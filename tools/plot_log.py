@@ -8,6 +8,7 @@ and the tracking errors as PNG files (default: into LOGDIR).
 """
 from __future__ import annotations
 
+import csv
 import sys
 from pathlib import Path
 
@@ -21,11 +22,38 @@ from flightctl import cli_args  # noqa: E402
 CHANNELS = ("z", "phi", "theta", "psi")
 
 
-def load_record(csv_path: Path) -> dict:
-    data = np.genfromtxt(csv_path, delimiter=",", names=True)
-    if data.size == 0:
+NEEDED = ("t", "x", "y", "z", "x_ref", "y_ref", "z_ref", "t1", "t2", "t3", "t4",
+          *(f"{p}_{c}" for p in ("xi", "xi_des", "xi_hat") for c in CHANNELS))
+
+
+def _read_columns(csv_path: Path) -> dict:
+    """The NEEDED columns of a controller.csv as float arrays; ValueError naming file:line."""
+    try:
+        with open(csv_path, newline="", encoding="utf-8") as file:
+            reader = csv.reader(file)
+            header = next(reader, None)
+            if header is None:
+                raise ValueError(f"{csv_path}: empty (no header, no control steps logged)")
+            missing = [n for n in NEEDED if n not in header]
+            if missing:
+                raise ValueError(f"{csv_path}:1: not a flightctl controller.csv (no column {missing[0]!r})")
+            index = [header.index(n) for n in NEEDED]
+            rows = []
+            for line_number, row in enumerate(reader, 2):
+                try:
+                    rows.append([float(row[i]) for i in index])
+                except (ValueError, IndexError):
+                    raise ValueError(f"{csv_path}:{line_number}: not a row of numbers") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{csv_path}: not a text file") from None
+    if not rows:
         raise ValueError(f"{csv_path}: no control steps logged")
-    data = np.atleast_1d(data)
+    data = np.array(rows)
+    return {name: data[:, k] for k, name in enumerate(NEEDED)}
+
+
+def load_record(csv_path: Path) -> dict:
+    data = _read_columns(csv_path)
 
     def cols(*names):
         return np.column_stack([data[n] for n in names])
@@ -47,9 +75,11 @@ def main(argv=None) -> int:
     path = Path(args.log)
     csv_path = path / "controller.csv" if path.is_dir() else path
     out = Path(args.out) if args.out else csv_path.parent
-    out.mkdir(parents=True, exist_ok=True)
     try:
-        rec = load_record(csv_path)
+        cli_args.check_output_dir("--out", out)
+        cli_args.check_input_file("log", csv_path)
+        rec = load_record(csv_path)  # all of it read and checked before anything is written
+        out.mkdir(parents=True, exist_ok=True)
     except (OSError, ValueError) as exc:
         print(f"plot_log: {exc}", file=sys.stderr)
         return 2

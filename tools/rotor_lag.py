@@ -105,7 +105,9 @@ def main(argv=None) -> int:
             for tau in taus:
                 r = results[(tn, st, tau)]
                 cells.append(f"{r['rmse_position_true']:.4f} / {100 * r['saturation_fraction']:.2f} %"
-                             + (" (diverged)" if r["diverged"] else ""))
+                             + (" (diverged)" if r["diverged"] else
+                                " (out of limits)" if r["end"] == "out_of_limits" else
+                                f" ({r['end']})" if r["end"] != "completed" else ""))
             print(f"| {st} | {tn} | " + " | ".join(cells) + " |")
     if args.json:
         cli_args.write_text_atomically(args.json, json.dumps(
