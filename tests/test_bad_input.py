@@ -93,3 +93,16 @@ def test_a_bad_input_is_one_clear_error(tmp_path, command, message, status):
              and not any(line.startswith(f"{w}: ") for w in words[1:])]
     assert not stray, f"more than the one line:\n{err}"
     assert listing(d) == before, f"left behind: {listing(d) - before}"
+
+
+def test_a_bundled_simulator_that_refuses_its_options_is_bad_input_and_nothing_is_flown(tmp_path):
+    """A bad value after -- reaches sim_bridge, which refuses it (exit 2) before any sample:
+    flightctl says so and exits 2 as well, without the summary of a flight that never happened
+    (before: a 20-line summary ending vehicle_lost, exit 4)."""
+    from ports import free_port
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--gcs", "0", "--with-sim",
+                           "--lockstep", "--summary-json", str(tmp_path / "fc.json"), "--", "--sensors", "bogus"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "argument --sensors: invalid choice: 'bogus'" in proc.stderr and "nothing flown" in proc.stderr
+    assert "flightctl summary" not in proc.stdout + proc.stderr and not (tmp_path / "fc.json").exists()
