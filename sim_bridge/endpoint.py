@@ -147,6 +147,7 @@ class VehicleEndpoint:
         self._scored_ms = None      # the sample whose target was scored before it was simulated
         self.origin_nwu = None  # the controller's local origin (GPS_GLOBAL_ORIGIN) about the home, once sent
         self.targets = self._scored = self.saturated = 0
+        self.commanded_in_air = 0  # commanded steps with the vehicle off the ground (what saturation is over)
         self._sum_sq_position = 0.0
         self.truth_rows: list | None = None   # set to a list to record the truth per sample (--truth-log)
         self.wall_s = 0.0
@@ -527,7 +528,9 @@ class VehicleEndpoint:
                 del positions[next(iter(positions))]
         if self.truth_rows is not None:
             self._record_truth(rotor_commands, armed)
-        self.saturated += saturated
+        if not plant.on_ground:  # in the air: on the ground, rotors at zero are no saturation
+            self.commanded_in_air += 1
+            self.saturated += saturated
         step = self.sim.step
         for _ in range(self.config.divider):
             step(rotor_commands, armed)
@@ -577,7 +580,8 @@ class VehicleEndpoint:
             "wall_s": self.wall_s,
             "touchdown": None if td is None else {"time_s": td.time, "vertical_speed_mps": td.vertical_speed,
                                                   "horizontal_speed_mps": td.horizontal_speed},
-            "saturation_fraction": self.saturated / flown if flown > 0 else 0.0,
+            # over the commanded steps in the air: armed with a rotor at 0 or 1 off the ground
+            "saturation_fraction": self.saturated / self.commanded_in_air if self.commanded_in_air else 0.0,
             "missed_deadlines": None if self.config.lockstep else self.missed_deadlines,
             "schedule_slips": None if self.config.lockstep else self.schedule_slips,
             "lockstep_timeouts": self.lockstep_timeouts if self.config.lockstep else None,
