@@ -225,6 +225,7 @@ class Envelope:
     acc_down_max: float = 3.0     # MPC_ACC_DOWN_MAX
     jerk_max: float = 4.0         # MPC_JERK_AUTO
     floor_m: float = 0.0          # home's height: a mission below it flies into the ground
+    yaw_rate_max: float = math.radians(45.0)  # rad/s: MPC_YAWRAUTO_MAX (deg/s)
 
     @classmethod
     def from_params(cls, params) -> "Envelope":
@@ -234,7 +235,7 @@ class Envelope:
         return cls(float(params["MPC_XY_VEL_MAX"]), float(params["MPC_Z_VEL_MAX_UP"]),
                    float(params["MPC_Z_VEL_MAX_DN"]), min(float(params["MPC_ACC_HOR"]), tilt),
                    float(params["MPC_ACC_UP_MAX"]), float(params["MPC_ACC_DOWN_MAX"]),
-                   float(params["MPC_JERK_AUTO"]))
+                   float(params["MPC_JERK_AUTO"]), yaw_rate_max=math.radians(float(params["MPC_YAWRAUTO_MAX"])))
 
 
 def check_envelope(trajectory, envelope: Envelope, step_s: float = 0.01) -> None:
@@ -259,6 +260,11 @@ def check_envelope(trajectory, envelope: Envelope, step_s: float = 0.01) -> None
                 if value > limit * (1.0 + 1e-9):
                     raise ValueError(f"{where}: peak {what} {value:.3g} exceeds {name} {limit:g} "
                                      f"(give the leg more time)")
+            turn = abs(trajectory.yaws[i + 1] - trajectory.yaws[i])  # unwrapped: the short way
+            yaw_rate = turn * SIGMA_PEAKS[1] / (trajectory.times[i + 1] - trajectory.times[i])
+            if yaw_rate > e.yaw_rate_max * (1.0 + 1e-9):
+                raise ValueError(f"{where}: peak yaw rate {math.degrees(yaw_rate):.3g} deg/s exceeds "
+                                 f"MPC_YAWRAUTO_MAX {math.degrees(e.yaw_rate_max):g} (give the leg more time)")
         return
     n = int(math.ceil(trajectory.duration / step_s))
     for k in range(n + 1):
@@ -270,7 +276,8 @@ def check_envelope(trajectory, envelope: Envelope, step_s: float = 0.01) -> None
                     (vz > e.z_vel_max_up, f"climb rate {vz:.3g} m/s exceeds MPC_Z_VEL_MAX_UP {e.z_vel_max_up:g}"),
                     (-vz > e.z_vel_max_dn, f"descent rate {-vz:.3g} m/s exceeds MPC_Z_VEL_MAX_DN {e.z_vel_max_dn:g}"),
                     (math.hypot(ax, ay) > e.acc_hor_max, f"horizontal acceleration {math.hypot(ax, ay):.3g} m/s^2 exceeds MPC_ACC_HOR (or the tilt limit) {e.acc_hor_max:.3g}"),
-                    (az > e.acc_up_max or -az > e.acc_down_max, f"vertical acceleration {az:.3g} m/s^2 beyond MPC_ACC_UP_MAX/DOWN_MAX"))
+                    (az > e.acc_up_max or -az > e.acc_down_max, f"vertical acceleration {az:.3g} m/s^2 beyond MPC_ACC_UP_MAX/DOWN_MAX"),
+                    (abs(r.yaw_rate) > e.yaw_rate_max * (1.0 + 1e-9), f"yaw rate {math.degrees(abs(r.yaw_rate)):.3g} deg/s exceeds MPC_YAWRAUTO_MAX {math.degrees(e.yaw_rate_max):g}"))
         for bad, text in problems:
             if bad:
                 raise ValueError(f"at t = {t:.2f} s: {text}")

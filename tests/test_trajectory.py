@@ -205,8 +205,18 @@ def test_the_envelope_refuses_what_the_vehicle_cannot_fly_naming_the_leg(tmp_pat
         check_envelope(load_waypoint_csv(fast), Envelope())
     with pytest.raises(ValueError, match=r"at t = 0.00 s: z = -1 m is below home"):
         check_envelope(Hover((0, 0, -1.0), 1.0), Envelope())
+    turn = tmp_path / "turn.csv"
+    turn.write_text("t,x,y,z,yaw\n0,0,0,1,0\n2,0,0,1,3\n")  # 3 rad in 2 s: 188 deg/s at the leg's peak
+    with pytest.raises(ValueError, match=r"turn.csv:3: peak yaw rate 188 deg/s exceeds MPC_YAWRAUTO_MAX 45"):
+        check_envelope(load_waypoint_csv(turn), Envelope())
+    turn.write_text("t,x,y,z,yaw\n0,0,0,1,0\n8,0,0,1,3\n")  # 47 deg/s: still too fast; 9 s is 41.8
+    with pytest.raises(ValueError, match="peak yaw rate 47"):
+        check_envelope(load_waypoint_csv(turn), Envelope())
+    turn.write_text("t,x,y,z,yaw\n0,0,0,1,0\n9,0,0,1,3\n")
+    check_envelope(load_waypoint_csv(turn), Envelope())
     params = default_params().as_dict()
     assert Envelope.from_params(params).acc_hor_max == 3.0  # MPC_ACC_HOR, below g tan(0.6) = 6.7
+    assert Envelope.from_params(params).yaw_rate_max == pytest.approx(math.radians(45.0))  # MPC_YAWRAUTO_MAX, PX4's
     assert Envelope.from_params({**params, "GDN_TILT_MAX": 0.1}).acc_hor_max == pytest.approx(9.81 * math.tan(0.1), rel=1e-3)
 
 
