@@ -152,6 +152,7 @@ class GcsPort:
         self.received = 0                      # admitted messages
         self.gcs_system: Optional[int] = None  # of the admitted ground station; None: none yet
         self.last_heartbeat_s: Optional[float] = None  # monotonic time of its last HEARTBEAT
+        self.last_heard_s: Optional[float] = None      # monotonic time of its last message of any kind
         self.param_service = ParamService(link, params, self.statustext, self.refused)
         self._next_service_s = 0.0
         self._text_id = 0
@@ -189,18 +190,34 @@ class GcsPort:
             return False
         self.received += 1
         self.gcs_system = src
+        self.last_heard_s = now = time.monotonic()
         if msg.get_type() == "HEARTBEAT":
-            self.last_heartbeat_s = time.monotonic()
+            self.last_heartbeat_s = now
         return True
 
     def heartbeat_age(self, now: float) -> Optional[float]:
         """Seconds since the admitted ground station's last HEARTBEAT (None: none heard yet)."""
         return None if self.last_heartbeat_s is None else now - self.last_heartbeat_s
 
+    def silence_age(self, now: float) -> Optional[float]:
+        """Seconds since the admitted ground station's last message of any kind (None: none admitted)."""
+        return None if self.last_heard_s is None else now - self.last_heard_s
+
+    def watch(self, now: float, timeout_s: float) -> Optional[str]:
+        """The ground-station watchdog (FS_GCS_T = ``timeout_s``): "lost" when the admitted station's
+        HEARTBEATs stopped (its link is lost: the failsafe acts), "silent" when a station admitted
+        without any HEARTBEAT (a script, or one back after its loss with a stray message) has said
+        nothing for as long (no link to lose, but the port is not held forever), else None."""
+        hb_age = self.heartbeat_age(now)
+        if hb_age is not None:
+            return "lost" if hb_age > timeout_s else None
+        quiet = self.silence_age(now)
+        return "silent" if quiet is not None and quiet > timeout_s else None
+
     def release(self) -> None:
         """The ground station is lost: forget it and let the next one take the port."""
         self.gcs_system = None
-        self.last_heartbeat_s = None
+        self.last_heartbeat_s = self.last_heard_s = None
         self.link.release_peer()
 
     def due(self, now: float) -> bool:

@@ -726,12 +726,17 @@ class FlightLoop:
             if gone:
                 self._finish("vehicle_lost", gone)
         if self.gcs is not None:
-            hb_age = self.gcs.heartbeat_age(time.monotonic())
-            if hb_age is not None and hb_age > p["FS_GCS_T"]:
-                self._event(f"ground station lost: no heartbeat for {hb_age:.1f} s", mavlink.MAV_SEVERITY_WARNING,
-                            to_gcs=False)  # it would not hear it
+            wall = time.monotonic()
+            verdict = self.gcs.watch(wall, p["FS_GCS_T"])
+            if verdict == "lost":
+                self._event(f"ground station lost: no heartbeat for {self.gcs.heartbeat_age(wall):.1f} s",
+                            mavlink.MAV_SEVERITY_WARNING, to_gcs=False)  # it would not hear it
                 self.gcs.release()
                 self.modes.on_gcs_lost(int(p["FS_GCS_ACT"]))
+            elif verdict == "silent":
+                self._event(f"ground station silent for {self.gcs.silence_age(wall):.1f} s and never a HEARTBEAT:"
+                            " the port is free for another", to_gcs=False)
+                self.gcs.release()
 
     def _lose_state(self, now: float, age_s: float) -> None:
         p = self.params

@@ -412,6 +412,27 @@ def test_the_admitted_ground_station_keeps_the_port_until_it_is_lost(h):
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED and h.loop.requests == ["land"] and h.gs.gcs_system == 77
 
 
+def test_a_station_admitted_without_heartbeats_frees_the_port_after_fs_gcs_t_of_silence(h):
+    """The watchdog of FS_GCS_T: a station whose HEARTBEATs stop is lost (the failsafe acts); one
+    admitted without any HEARTBEAT (after its loss, one stray PARAM_REQUEST_READ) is only silent,
+    no failsafe, but after FS_GCS_T of silence the port is free: before, it held the port for
+    good and every other ground station was ignored (audit, 2026-12-24)."""
+    import time
+    h.hello()
+    now = time.monotonic()
+    assert h.gs.watch(now, 5.0) is None and h.gs.watch(now + 6.0, 5.0) == "lost"
+    h.gs.release()
+    h.send(h.gcs.mav.param_request_read_encode(1, 1, b"VEH_MASS", -1))  # back, no HEARTBEAT
+    h.wait("PARAM_VALUE")
+    assert h.gs.gcs_system == GCS_SYS and h.gs.heartbeat_age(time.monotonic()) is None
+    now = time.monotonic()
+    assert h.gs.watch(now + 1.0, 5.0) is None and h.gs.watch(now + 6.0, 5.0) == "silent"
+    h.gs.release()
+    h.gcs.mav.srcSystem = 77  # another station takes the port
+    ack, _ = h.command(mavlink.MAV_CMD_NAV_LAND)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and h.gs.gcs_system == 77
+
+
 # --- parameters ----------------------------------------------------------------------------------
 
 def test_param_request_list_sends_every_parameter_once(h):

@@ -95,6 +95,9 @@ class FakeGcs:
     def heartbeat_age(self, now):
         return None
 
+    def watch(self, now, timeout_s):
+        return None
+
     def farewell(self, loop):
         pass
 
