@@ -49,7 +49,7 @@ from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop_stats import LoopStats
 from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_s, Shifted, Translated, Truncated,
                                 resolve_at_start, takeoff_trajectory)
-from flightctl.modes import (Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
+from flightctl.modes import (FORCED_IN_AIR, Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
                              level_and_still, parameter_problems)
 from flightctl.sensor_input import SensorSample, TruthSample
 from flightctl.trajectory import Envelope
@@ -505,7 +505,8 @@ class FlightLoop:
         if self._auto_arm_pending and t >= self._auto_arm_next_t:
             self._retry_auto_arm(t, sample)
         if self._flown and not modes.armed:  # disarmed
-            self._finish(self._end_of_flight())
+            forced_in_air = bool(modes.history) and modes.history[-1][2] == FORCED_IN_AIR
+            self._finish(self._end_of_flight(), "a forced disarm cut the motors in the air" if forced_in_air else "")
         elif self._stop_deadline is not None and not modes.armed:
             self._finish("signal")  # the sample after motors to zero answered: leave now
         if t >= self._next_progress_t:

@@ -57,6 +57,8 @@ PX4_MAIN_AUTO = 4
 PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_MISSION, PX4_AUTO_LAND = 2, 3, 4, 6
 
 
+FORCED_IN_AIR = "disarmed by the ground station (forced, in the air: the motors cut)"
+
 class Mode(Enum):
     DISARMED = 0
     GROUND = 1
@@ -260,7 +262,8 @@ class ModeMachine:
             self._go(Mode.DISARMED, "disarmed by the ground station")
             return True, "disarmed"
         if command == "force_disarm":
-            self._go(Mode.DISARMED, "disarmed by the ground station (forced)")
+            in_air = self.armed and not facts.landed and mode is not Mode.GROUND
+            self._go(Mode.DISARMED, FORCED_IN_AIR if in_air else "disarmed by the ground station (forced)")
             return True, "disarmed (forced)"
         if command in ("takeoff", "mission_start"):
             if mode is Mode.GROUND:  # after the spool-up (COM_SPOOLUP_TIME since arming): on_step

@@ -18,7 +18,7 @@ from flightctl.link import LinkClosedError, mavlink
 from flightctl.loop import FlightLoop, LoopOptions
 from flightctl.messages import StateSample
 from flightctl.missions import Truncated
-from flightctl.modes import Facts, Mode, ModeMachine, arming_refusal, level_and_still, parameter_problems, px4_mode
+from flightctl.modes import FORCED_IN_AIR, Facts, Mode, ModeMachine, arming_refusal, level_and_still, parameter_problems, px4_mode
 from flightctl.param_decls import default_params
 from flightctl.rotations import euler_to_quat
 from flightctl.trajectory import Hover, PaperTrajectory
@@ -362,6 +362,7 @@ def test_arming_refusals_and_the_disarm_in_flight_rule():
     accepted, why = machine.request("disarm", flying)
     assert not accepted and "21196" in why and machine.mode is Mode.TAKEOFF
     assert machine.request("force_disarm", flying)[0] and machine.mode is Mode.DISARMED
+    assert machine.history[-1][2] == FORCED_IN_AIR  # said so: the motors were cut in the air
 
 
 @pytest.mark.e2e
@@ -418,7 +419,7 @@ def test_arming_over_mavlink_refused_with_the_reason_then_accepted_and_disarm_in
         assert command(arm, 0, 21196) == mavlink.MAV_RESULT_ACCEPTED
         wait("HEARTBEAT", lambda m: not m.base_mode & 128)  # the last word: disarmed
         assert fc.wait(20) == 0, fc.stderr_text()  # a flight ended by a disarm on command
-        assert "flight ended: disarmed" in fc.stderr_text()
+        assert "flight ended: disarmed (a forced disarm cut the motors in the air)" in fc.stderr_text()
         link.close()
 
 
