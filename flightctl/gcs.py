@@ -208,6 +208,11 @@ class GroundStation(GcsPort):
             if p[0] == 0.0:
                 return self._request(loop, "force_disarm" if p[1] == FORCE_ARM_DISARM else "disarm")
             return mavlink.MAV_RESULT_DENIED, f"arm/disarm: param1 {p[0]:g} is neither 1 nor 0", []
+        if command == mavlink.MAV_CMD_NAV_TAKEOFF and math.isfinite(p[6]) and p[6] != 0.0:
+            result, reason, replies = self._request(loop, LOOP_COMMANDS[command])
+            if result == mavlink.MAV_RESULT_ACCEPTED:  # said, not silently dropped (docs/mavlink.md)
+                reason = (f"takeoff: altitude {p[6]:g} m not used; the climb goes to the mission's first point")
+            return result, reason, replies
         if command in LOOP_COMMANDS:
             return self._request(loop, LOOP_COMMANDS[command])
         if command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:  # param1 0: hold here, 1: continue the mission
@@ -215,6 +220,10 @@ class GroundStation(GcsPort):
                 return self._request(loop, "hold" if p[0] == 0.0 else "mission_start")
             return mavlink.MAV_RESULT_DENIED, f"pause/continue: param1 {p[0]:g} is neither 0 nor 1", []
         if command == mavlink.MAV_CMD_DO_SET_MODE:  # PX4's: param2 main mode, param3 sub mode
+            if not (math.isfinite(p[0]) and int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+                # as PX4's commander: the custom modes are read only with this flag in param1
+                return mavlink.MAV_RESULT_UNSUPPORTED, "set mode: only PX4 custom modes (param1 with " \
+                    "MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)", []
             wanted = requested_mode(p[1], p[2]) if all(math.isfinite(v) for v in p[1:3]) else None
             if wanted is None:
                 return mavlink.MAV_RESULT_UNSUPPORTED, f"set mode: main {p[1]:g} sub {p[2]:g} is not one of " \

@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 
 from flightctl.gcs_port import GcsPort
+from flightctl.link import mavlink
 
 from .sim_messages import heartbeat_msg
 
@@ -32,9 +33,12 @@ class SimParamPort(GcsPort):
             return
         for msg, _ in self.link.poll(0.0):
             if self.admit(msg):
-                self.param_service.handle(msg, armed=True)
-        age = self.heartbeat_age(now)
-        if age is not None and age > GCS_RELEASE_S:
+                if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):  # a component acknowledges each command
+                    self.link.send(self.link.mav.command_ack_encode(
+                        msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+                else:
+                    self.param_service.handle(msg, armed=True)
+        if self.watch(now, GCS_RELEASE_S):  # its heartbeats stopped, or one that never sent any went silent
             self.release()
         if self.gcs_system is None:
             return

@@ -285,6 +285,8 @@ def test_do_set_mode_with_pymavlinks_px4_mode_map(h, name, wanted):
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED and h.loop.requests == [wanted]
     ack, _ = h.command(mavlink.MAV_CMD_DO_SET_MODE, *mavutil.px4_map["POSCTL"])  # a mode we do not fly
     assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED and h.loop.requests == [wanted]
+    ack, _ = h.command(mavlink.MAV_CMD_DO_SET_MODE, 0, main, sub)  # no custom-mode flag: not PX4's custom mode
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED and h.loop.requests == [wanted]
 
 
 # --- message rates and requests ------------------------------------------------------------------
@@ -355,6 +357,16 @@ def test_commands_go_to_the_loop_and_are_acked(h, kind):
             text = h.wait("STATUSTEXT", timeout=0.5)
             assert text.severity == mavlink.MAV_SEVERITY_WARNING and text.text == "takeoff refused: already flying"
     assert len(h.loop.requests) == len(cases)
+
+
+def test_a_takeoff_altitude_is_said_to_be_unused_not_dropped_silently(h):
+    """NAV_TAKEOFF's param7: the takeoff climbs to the mission's first point (docs/mavlink.md), and
+    the ground station is told so when it asked for an altitude."""
+    h.hello()
+    ack, _ = h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and h.loop.requests == ["takeoff"]
+    text = h.wait("STATUSTEXT", timeout=0.5)
+    assert text.text.startswith("takeoff: altitude 5 m not used")
 
 
 def test_unknown_and_bad_commands(h):

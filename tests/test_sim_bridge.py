@@ -517,6 +517,11 @@ def test_parameter_port_lists_reads_and_sets_the_simulators_parameters_live(tmp_
         after = [m.zacc for m in ctl.of_type("HIL_SENSOR")[set_at + 3:]]
         assert all(z == pytest.approx(-9.81, abs=0.3) for z in before)
         assert all(z == pytest.approx(-19.62, abs=0.6) for z in after)
+        inbox.clear()  # a command to the simulator's component: acknowledged, as every component does
+        gcs.send(gcs.mav.command_long_encode(1, 200, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        pump_until(lambda: any(m.get_type() == "COMMAND_ACK" for m in inbox))
+        ack = next(m for m in inbox if m.get_type() == "COMMAND_ACK")
+        assert ack.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and ack.result == mavlink.MAV_RESULT_UNSUPPORTED
         gcs.close()
         ctl.link.close()
 
