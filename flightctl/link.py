@@ -16,7 +16,7 @@ or call ``link.mav.heartbeat_send(...)``: both encode once (pymavlink) and make 
 
 Dropped input never raises out of :meth:`MavLink.poll`; it is counted in ``link.dropped``:
 
-- ``garbage``: bytes that do not start a frame (pymavlink's "Bad prefix" BAD_DATA).
+- ``garbage``: bytes that do not start a frame (pymavlink's "Bad prefix" BAD_DATA), or an empty datagram.
 - ``bad_crc``: a frame of a known id whose checksum (with its CRC_EXTRA) is wrong.
 - ``truncated``: a datagram that ends inside a frame (bytes left in the parser).  UDP only.
 - ``unknown_msgid``: an id the dialect lacks.  pymavlink cannot check such a frame's CRC (the
@@ -373,6 +373,9 @@ class MavLink:
             t_ns = time.monotonic_ns()
             if self._peer is not None and addr != self._peer:
                 dropped["wrong_peer"] += 1
+                continue
+            if not data:  # an empty datagram carries no frame: counted as bytes that start none
+                dropped["garbage"] += 1
                 continue
             n_before = len(out)
             reasons = self._parse(data, t_ns, out)

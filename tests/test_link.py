@@ -205,6 +205,14 @@ def test_garbage_is_counted_and_the_next_datagram_still_arrives(server_and_peer)
     assert server.dropped["garbage"] == 1
 
 
+def test_an_empty_datagram_is_counted_as_garbage(server_and_peer):
+    server, peer = server_and_peer
+    peer.sendto(b"", server.local_address)
+    peer.sendto(heartbeat_frame(), server.local_address)
+    assert [m.get_type() for m, _ in wait_messages(server, 1)] == ["HEARTBEAT"]
+    assert server.dropped["garbage"] == 1
+
+
 def test_garbage_before_a_frame_in_one_datagram(server_and_peer):
     server, peer = server_and_peer
     peer.sendto(b"noise" + heartbeat_frame(), server.local_address)
