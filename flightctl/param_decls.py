@@ -184,7 +184,9 @@ DECLARATIONS: tuple[Param, ...] = tuple([
          " only FS_LOST_T does, when the vehicle is lost for good."),
     _real("FS_HOLD_T", 2.0, 0.0, 60.0, "s", "State loss in the air: equal hover thrusts this long, then descend"),
     _real("FS_DESC_THR", 0.9, 0.5, 1.0, "-", "Open-loop descent thrust after FS_HOLD_T, fraction of hover"),
-    _real("FS_LOST_T", 5.0, 0.1, 600.0, "s", "No state sample for this long: vehicle lost, flightctl exits (3)"),
+    _real("FS_LOST_T", 5.0, 0.1, 600.0, "s", "No sample at all for this long: vehicle lost, flightctl exits (3)",
+          "Samples that keep arriving without a usable state (refused, or the estimator without an"
+          " output) are not a lost vehicle: each is answered and the state-loss failsafe goes on."),
     _real("FS_GCS_T", 5.0, 0.5, 300.0, "s", "No heartbeat from a connected ground station this long: GCS lost"),
     _int("FS_GCS_ACT", 0, 0, 2, "-", "GCS-loss action: 0 none (reported), 1 hold position, 2 land"),
     _int("FS_TERM_ACT", 0, 0, 1, "-", "On SIGINT/SIGTERM in the air: 0 land, then exit; 1 hold (a second signal lands)",
