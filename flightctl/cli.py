@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -35,6 +36,7 @@ from flightctl import cli_args
 from flightctl.state_source import SOURCES
 from flightctl.cli_args import UsageError
 from flightctl.cpu_affinity import check_cpus, pin_to_cpus
+from flightctl.frames import PX4_SITL_HOME, Home
 from flightctl.geometry import FRAMES, MOT_FRAMES
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
@@ -127,6 +129,30 @@ class BundledSim:
         self._relay.join(timeout=1.0)
         said = next((line for line in reversed(self.last_lines) if line.strip()), "")
         return f"sim_bridge exited with status {self.proc.returncode}" + (f": {said}" if said else "")
+
+
+def bundled_sim_home(args, environ=None):
+    """The home the bundled sim_bridge flies about (its --home after --, else PX4_HOME_LAT / LON /
+    ALT, else PX4 SITL's default, as sim_bridge reads them): the truth's local origin, so that on
+    ``--est truth`` heights are above the simulator's ground, as on its ODOMETRY.  None when it
+    cannot be read (sim_bridge then refuses it itself)."""
+    env = os.environ if environ is None else environ
+    extra = [a for a in args.sim_args if a != "--"]
+    text = None
+    for i, a in enumerate(extra):
+        if a == "--home" and i + 1 < len(extra):
+            text = extra[i + 1]
+        elif a.startswith("--home="):
+            text = a.split("=", 1)[1]
+    d = PX4_SITL_HOME
+    if text is None:
+        text = ",".join(env.get(k) or str(v) for k, v in (("PX4_HOME_LAT", d.lat_deg), ("PX4_HOME_LON", d.lon_deg),
+                                                           ("PX4_HOME_ALT", d.alt_m)))
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        return None
+    return Home(lat, lon, alt) if all(math.isfinite(v) for v in (lat, lon, alt)) else None
 
 
 def _stop(proc: subprocess.Popen, grace: float) -> int | None:
@@ -340,6 +366,7 @@ def fly(args) -> int:
         alive = sim.failure if sim is not None else None
         loop = FlightLoop(MavlinkVehicle(link, args.lockstep, alive), params.as_dict(), mission,
                           LoopOptions(lockstep=args.lockstep, rate_hz=rate, quiet=args.quiet,
+                                      truth_origin=bundled_sim_home(args) if args.with_sim else None,
                                       auto_arm=not args.no_auto_arm, then=args.then), gcs=gcs, log=log)
 
         def on_signal(signum, frame):  # only a flag: the loop acts on it at its next iteration

@@ -80,6 +80,7 @@ class LoopOptions:
     auto_arm: bool = True            # ground start: arm and take off at the first sample
     progress_period_s: float = 5.0   # stderr progress line every this many flight seconds
     then: str = "hold"               # a mission that ends in the air: "hold" at its last point, or "land"
+    truth_origin: Optional[object] = None  # frames.Home: the simulator's home, when known (a bundled sim_bridge)
 
 
 def default_controller(params):
@@ -115,6 +116,8 @@ class FlightLoop:
         self.guard = SampleGuard(self.params)
         self.land = LandDetector(self.params)       # landed until the vehicle is seen flying
         self.state_source = make_source(self.params)  # EST_SOURCE: our EKF, ODOMETRY or the truth
+        if self.state_source.name == "truth" and options.truth_origin is not None:
+            self.state_source.origin = options.truth_origin  # the simulator's frame: heights above its ground
         if hasattr(transport, "set_step_kind"):  # what steps the flight: the source's input
             transport.set_step_kind(STEP_KIND[self.state_source.name])
         self.truth_score = TruthScore()
@@ -538,7 +541,7 @@ class FlightLoop:
         self._mission_ends_on_ground = end[2] <= ENDS_ON_GROUND_M  # the plan lands: its end is a landing
         self._mission_truncated = isinstance(self.mission, Truncated)
         airborne = is_airborne_start(sample.measurement)
-        if airborne and self.state_source.name == "truth":
+        if airborne and self.state_source.name == "truth" and self.options.truth_origin is None:
             self._fly_from_here(position)
         self.trajectory = self.mission
         self.controller = self.controller_factory(self.params)

@@ -189,19 +189,44 @@ def test_the_climb_to_a_high_first_point_gets_the_time_the_envelope_needs():
 
 
 def test_an_airborne_start_on_the_truth_flies_the_mission_from_where_the_vehicle_is(tmp_path):
-    """The truth's local origin is its first sample (PX4's too), so an airborne start reads
-    (0, 0, 0) eight metres up: the mission is moved to begin there, and the flight tracks it as
-    on ODOMETRY (HIL_STATE_QUATERNION's 1e-7 deg, about 1 cm, is the floor), not 8 m off."""
-    out = tmp_path / "fc.json"
-    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "truth", "--udp", str(free_port()), "--with-sim",
-                           "--lockstep", "--quiet", "--gcs", "0", "--duration", "10", "--summary-json", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    """A simulator flightctl did not start: the truth's local origin is its first sample (PX4's
+    too), so an airborne start reads (0, 0, 0) eight metres up; the mission is moved to begin
+    there, and the flight tracks it as on ODOMETRY (HIL_STATE_QUATERNION's 1e-7 deg, about 1 cm, is
+    the floor), not 8 m off (before: 8.1 m, exit 6)."""
+    port, out = free_port(), tmp_path / "fc.json"
+    sim = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "--udp", str(port), "--lockstep", "--quiet",
+                            "--timeout", "2"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "truth", "--udp", str(port), "--lockstep",
+                               "--quiet", "--gcs", "0", "--duration", "10", "--summary-json", str(out)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+    finally:
+        sim.kill()
+        sim.wait()
     assert proc.returncode == 0, proc.stderr
     s = json.loads(out.read_text())
     assert [m[1] for m in s["mode_history"]] == ["mission", "land", "disarmed"] and s["end"] == "completed"
     assert s["rmse_position"] == pytest.approx(0.00436, rel=0.05)  # measured 0.004360 (lockstep: deterministic)
     assert s["max_position_error"] < 0.02
     assert any("flown from where the vehicle is, moved by (-1.41, -0.00, -8.00) m" in e["text"] for e in s["events"])
+
+
+def test_on_the_truth_of_its_bundled_simulator_flightctl_knows_the_ground(tmp_path):
+    """flightctl --with-sim --est truth: the truth's origin is the home flightctl's sim_bridge flies
+    about, so heights are above its ground. A hover that starts in the air at rest is an airborne
+    start (before: read as (0, 0, 0) at rest, taken for the ground, armed at idle: the vehicle fell
+    1 m and hit the ground at 4.4 m/s); it touches down only in its landing, after the 10 s."""
+    out = tmp_path / "fc.json"
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--est", "truth", "--udp", str(free_port()), "--with-sim",
+                           "--lockstep", "--gcs", "0", "--mission", "hover", "--duration", "10", "--summary-json",
+                           str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(out.read_text())
+    assert [m[1] for m in s["mode_history"]] == ["mission", "land", "disarmed"] and s["end"] == "completed"
+    assert s["rmse_position"] == pytest.approx(0.00279, rel=0.05)  # measured 0.002795
+    touchdown = float(proc.stdout.split("touchdown", 1)[1].split("t =", 1)[1].split("s", 1)[0])
+    assert touchdown > 10.0  # in the landing, not at the start
+    assert not any("moved by" in e["text"] for e in s["events"])
 
 
 def test_a_csv_that_lands_on_raw_sensors_completes_its_landing_not_a_saturation_failure(tmp_path):
