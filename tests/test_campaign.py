@@ -2,6 +2,7 @@
 independence, resume after an interruption, and small campaigns on Dask (a LocalCluster the
 command starts, and an existing cluster through --scheduler)."""
 import csv
+import hashlib
 import json
 import shutil
 import signal
@@ -339,7 +340,9 @@ def test_results_carry_the_code_version_and_a_mix_is_reported(reference, tmp_pat
     out = tmp_path / "out"
     shutil.copytree(reference["out"], out)
     lines = (out / "results.jsonl").read_text().splitlines()
-    assert len({json.loads(x)["code"] for x in lines[1:]}) == 1
+    [code] = {json.loads(x)["code"] for x in lines[1:]}
+    # a hash of the modules that flew (before 2026-12-24 it hashed no file at all: sha256 of nothing)
+    assert code != hashlib.sha256(b"").hexdigest()[:12]
     row = json.loads(lines[3])
     row["code"] = "0123456789ab"  # as if flown by a worker with other code
     lines[3] = json.dumps(row)

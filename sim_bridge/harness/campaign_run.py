@@ -19,7 +19,9 @@ import json
 import math
 import os
 import socket
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -43,7 +45,7 @@ def code_version() -> str:
     """Hash of the source files of the project modules loaded in this process (called after a
     flight: what flew it), without the report-only modules; computed once per process, so a
     long-lived worker reports the code it imported, not what is on disk later."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # the project: flightctl/ and sim_bridge/ below it
     files = set()
     for module in list(sys.modules.values()):
         name = getattr(module, "__file__", None)
@@ -239,9 +241,19 @@ def dask_client(scheduler: str | None, workers: int | None, log=print):
             client.close()
         return
     n = workers or cores()
-    # loopback only, the scheduler's HTTP routes (health, metrics) too, on a free port (not 8787)
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0", silence_logs=40) as cluster, Client(cluster) as client:
+    # the worker processes are started with SIGINT ignored, which they inherit: a Ctrl-C reaches the
+    # whole process group, and only this driver is to act on it (it stops, says what is stored and
+    # exits 130); workers that died of it filled the terminal with the nannies' tracebacks
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        # loopback only, the scheduler's HTTP routes (health, metrics) too, on a free port (not 8787)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address="127.0.0.1:0", silence_logs=40)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+    with cluster, Client(cluster) as client:
         log(f"dask: LocalCluster of {n} worker process{'es' if n != 1 else ''} at {cluster.scheduler_address}")
         yield client
 
