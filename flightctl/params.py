@@ -392,7 +392,10 @@ class ParamSet:
             if not ok:
                 raise ParamError(f"{name}: wrong type: file says MAV_PARAM_TYPE {code},"
                                  f" declared {p.ptype} ({p.mav_type})")
-        return name, float(value)
+        number = float(value)
+        if not math.isfinite(number):  # named as the file writes it (1e400 is no "inf" there)
+            raise ParamError(f"{name}: value {value[:20]} is not finite")
+        return name, number
 
     def save_qgc(self, path, sysid: int = 1, compid: int = 1, header: str = "") -> None:
         """Write QGroundControl ``.params`` (tab-separated; values round trip exactly)."""

@@ -17,6 +17,7 @@ preflight problems), 2 on misuse (a bad option, an unreadable or invalid --param
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -116,7 +117,6 @@ def main(argv, prog: str, factory, compid: int = 1, preflight=None) -> int:
             print(f"{len(changed)} of {len(values)} values in {args.file} differ", file=sys.stderr)
         elif args.command == "export":
             import io
-            import os
             import tempfile
             with tempfile.TemporaryDirectory() as tmp:
                 path = os.path.join(tmp, "out.params")
@@ -136,6 +136,9 @@ def main(argv, prog: str, factory, compid: int = 1, preflight=None) -> int:
     except ParamError as exc:
         print(str(exc), file=sys.stderr)
         return 1
+    except BrokenPipeError:  # the reader had enough (``list | head``): no error, and nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the interpreter's exit flush too
+        return 0
     except (OSError, cli_args.UsageError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

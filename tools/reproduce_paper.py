@@ -80,10 +80,13 @@ def main(argv=None) -> int:
     ap.add_argument("--params", default=str(ROOT / "params/paper.params"), help="flightctl parameter file")
     ap.add_argument("--sim-params", default=str(ROOT / "params/sim_paper.params"), help="sim_bridge parameter file")
     ap.add_argument("--seeds", type=cli_args.positive_count, default=5, help="noise seeds per noisy condition (default 5)")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated ablation variants")
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help="comma-separated ablation variants (full, the paper's controller, is always flown)")
     ap.add_argument("--quick", action="store_true",
                     help=f"only the variants {', '.join(QUICK_VARIANTS)} (overrides --variants)")
-    ap.add_argument("--conditions", default=",".join(ABLATION_CONDITIONS), help="comma-separated conditions")
+    ap.add_argument("--conditions", default=",".join(ABLATION_CONDITIONS),
+                    help="comma-separated conditions of the ablation (full always flies Table 3's "
+                         f"{', '.join(MAIN_CONDITIONS)} as well: the table is always printed)")
     ap.add_argument("--duration", type=cli_args.positive, default=None, help="flight length in s (default: the paper's 50 s)")
     ap.add_argument("--jobs", type=cli_args.positive_count, default=os.cpu_count() or 1, help="worker processes")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
