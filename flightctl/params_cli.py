@@ -11,7 +11,7 @@
                             ground-station port, or of --params FILE over the defaults
   docs                      the Markdown reference (params/README.md is generated from it)
 
-Exit status 0 on success, 1 when check finds errors (each as file:line: reason, then the
+Exit status 0 on success, 1 when check finds errors or save --gcs gets no full answer (each as file:line: reason, then the
 preflight problems), 2 on misuse (a bad option, an unreadable or invalid --params file).
 """
 from __future__ import annotations
@@ -60,8 +60,11 @@ def _fetch_over_mavlink(params: ParamSet, port: int, timeout: float) -> None:
                     count = msg.param_count
                     name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
                     got[name] = msg.param_value
-        if count is None or len(got) < count:
-            raise ParamError(f"got {len(got)} of {count if count is not None else '?'} parameters from UDP {port}")
+        if count is None:  # nothing answered: not a usage error, the vehicle is not there for us
+            raise ParamError(f"--gcs {port}: no PARAM_VALUE within {timeout:g} s: no flightctl ground-station port "
+                             "there, or another ground station holds it (it answers one at a time)")
+        if len(got) < count:
+            raise ParamError(f"--gcs {port}: got {len(got)} of {count} parameters within {timeout:g} s (nothing written)")
     params.update({name: params.from_wire(name, value) for name, value in got.items() if name in params})
 
 
