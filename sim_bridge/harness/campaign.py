@@ -208,7 +208,8 @@ def main(argv=None) -> int:
             _log(f"error: {len(errors)} flights raised (not stored; a rerun retries them)")
         if not _complete(flights, store):
             left = len(flights) - sum(f.key in store.done for f in flights)
-            _log(f"{left} flights still to fly; run the same command again to continue")
+            _log(f"{left} flights still to fly; run the same command again to continue "
+                 "(the tables and figures are written once every flight is stored)")
             return EXIT_FLIGHT_ERRORS if errors else 0
         _write_outputs(spec, flights, store.done, gains, out, args, traces)
         run["complete"] = True

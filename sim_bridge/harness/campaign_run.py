@@ -172,6 +172,7 @@ class Progress:
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.started = time.monotonic()
         self._last_decile = -1
+        self._shown = None  # the count of the last line written
         self.errors = 0
         self.show()
 
@@ -199,12 +200,19 @@ class Progress:
                 f"elapsed {_clock(elapsed)}  eta {_clock(eta)}")
         self.stream.write(("\r" + text + "\033[K") if self.tty else text + "\n")
         self.stream.flush()
+        self._shown = self.done
 
     def close(self) -> None:
-        if self.enabled and self.tty:
+        """The last count, on a terminal and, when it moved since its last line, in a log too (a
+        --limit run that stops inside a decile)."""
+        if not self.enabled:
+            return
+        if self.tty:
             self.show(final=True)
             self.stream.write("\n")
             self.stream.flush()
+        elif self._shown != self.done:
+            self.show(final=True)
 
 
 def _clock(seconds: float) -> str:
