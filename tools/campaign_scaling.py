@@ -262,6 +262,9 @@ def resume_check(args, reference: Path, how: str) -> bool:
     flew = entry.get("flown", 0)
     print(f"  resumed: exit {code}, {wall:.1f} s wall, flew {flew} flights (expected {total - stored})")
     ok = code == 0 and flew == total - stored and 0 < stored < total and not left
+    if not 0 < stored < total:  # the check needs a campaign stopped part-way: say why it cannot judge
+        print(f"  FAILED: the {sig.name} came with {stored} of {total} flights stored, not part-way;"
+              " give the campaign more flights (--samples) so that it is still flying")
     return compare(reference, out, f"uninterrupted vs {sig.name} + resume") and ok
 
 
