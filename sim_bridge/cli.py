@@ -184,7 +184,9 @@ def open_link(args) -> MavLink:
 
 
 def format_summary(s: dict) -> str:
-    rows = [("ended", s["end"]),
+    ended = s["end"] + (" (by a signal: SIGINT, or SIGTERM as flightctl ends its bundled simulator)"
+                        if s["end"] == "interrupted" else "")
+    rows = [("ended", ended),
             ("mode", f"{s['mode']} at {s['rate_hz']:g} Hz"),
             ("position RMSE (truth vs target)",
              "n/a (no POSITION_TARGET_LOCAL_NED received)" if s["rmse_position"] is None
