@@ -162,8 +162,10 @@ def print_report(report: dict) -> None:
     print(f"{'condition':<12} {'position RMSE [m]':>22} {'xi RMSE':>10} {'paper':>9} {'ratio':>7} {'saturated':>10}")
     for c, e in report["conditions"].items():
         pos = f"{e['rmse_position']:.5f}"
-        if "rmse_position_std" in e:
+        if len(e.get("rmse_position_runs", ())) > 1:  # a spread over seeds (one seed has none)
             pos += f" ± {e['rmse_position_std']:.5f}"
+        elif e.get("seeds"):
+            pos += f" (seed {e['seeds'][0]})"
         paper = PAPER_TABLE3[c]
         print(f"{c:<12} {pos:>22} {e['rmse_xi']:>10.2e} {paper:>9.5f} {e['rmse_position'] / paper:>7.3f} "
               f"{100 * e['saturation_fraction']:>9.3f}%")
