@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import subprocess
@@ -36,7 +35,7 @@ from flightctl import cli_args
 from flightctl.state_source import SOURCES
 from flightctl.cli_args import UsageError
 from flightctl.cpu_affinity import check_cpus, pin_to_cpus
-from flightctl.frames import PX4_SITL_HOME, Home
+from flightctl.frames import simulator_home
 from flightctl.geometry import FRAMES, MOT_FRAMES
 from flightctl.param_decls import default_params
 from flightctl.params import ParamError
@@ -132,11 +131,10 @@ class BundledSim:
 
 
 def bundled_sim_home(args, environ=None):
-    """The home the bundled sim_bridge flies about (its --home after --, else PX4_HOME_LAT / LON /
-    ALT, else PX4 SITL's default, as sim_bridge reads them): the truth's local origin, so that on
-    ``--est truth`` heights are above the simulator's ground, as on its ODOMETRY.  None when it
-    cannot be read (sim_bridge then refuses it itself)."""
-    env = os.environ if environ is None else environ
+    """The home the bundled sim_bridge flies about (flightctl.frames.simulator_home of its --home
+    after --, as sim_bridge reads it): the truth's local origin, so that on ``--est truth`` heights
+    are above the simulator's ground, as on its ODOMETRY.  None when it cannot be read (sim_bridge
+    then refuses it itself)."""
     extra = [a for a in args.sim_args if a != "--"]
     text = None
     for i, a in enumerate(extra):
@@ -144,15 +142,10 @@ def bundled_sim_home(args, environ=None):
             text = extra[i + 1]
         elif a.startswith("--home="):
             text = a.split("=", 1)[1]
-    d = PX4_SITL_HOME
-    if text is None:
-        text = ",".join(env.get(k) or str(v) for k, v in (("PX4_HOME_LAT", d.lat_deg), ("PX4_HOME_LON", d.lon_deg),
-                                                           ("PX4_HOME_ALT", d.alt_m)))
     try:
-        lat, lon, alt = (float(x) for x in text.split(","))
+        return simulator_home(text, os.environ if environ is None else environ)
     except ValueError:
         return None
-    return Home(lat, lon, alt) if all(math.isfinite(v) for v in (lat, lon, alt)) else None
 
 
 def _stop(proc: subprocess.Popen, grace: float) -> int | None:

@@ -139,6 +139,37 @@ class Home:
 PX4_SITL_HOME = Home(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
 
 
+def parse_home(text: str) -> Home:
+    """'LAT,LON,ALT' (degrees, degrees, metres AMSL) -> Home; ValueError naming --home otherwise."""
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--home wants LAT,LON,ALT (degrees, degrees, metres AMSL), not {text!r}") from None
+    if not (-89.0 <= lat <= 89.0 and -180.0 <= lon <= 180.0 and -500.0 <= alt <= 9000.0):
+        raise ValueError(f"--home {text!r} is out of range (lat -89..89, lon -180..180, alt -500..9000 m)")
+    return Home(lat, lon, alt)
+
+
+def simulator_home(home_text: str | None, environ) -> Home:
+    """The home a simulator flies about, as PX4 SITL reads it: ``home_text`` (sim_bridge's
+    --home), else PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT when set, else PX4_SITL_HOME.
+    sim_bridge takes its home here, and flightctl the home of the sim_bridge it starts (the
+    truth's origin).  ``environ``: the process environment (a mapping, handed in: no I/O here).
+    ValueError naming the input."""
+    if home_text is not None:
+        return parse_home(home_text)
+    env = environ
+    if any(env.get(k) for k in ("PX4_HOME_LAT", "PX4_HOME_LON", "PX4_HOME_ALT")):
+        d = PX4_SITL_HOME
+        text = ",".join(env.get(k) or str(v) for k, v in (("PX4_HOME_LAT", d.lat_deg), ("PX4_HOME_LON", d.lon_deg),
+                                                           ("PX4_HOME_ALT", d.alt_m)))
+        try:
+            return parse_home(text)
+        except ValueError as exc:
+            raise ValueError(f"PX4_HOME_LAT/LON/ALT: {exc}") from None
+    return PX4_SITL_HOME
+
+
 def ned_to_geodetic(pos_ned_m: Vec3, home: Home = PX4_SITL_HOME) -> Vec3:
     """Local NED position (m) to (lat deg, lon deg, alt m AMSL), flat earth about ``home``.
 

@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 from flightctl import cli_args
 from flightctl.cpu_affinity import pin_to_cpus
-from flightctl.frames import PX4_SITL_HOME, Home
+from flightctl.frames import Home, simulator_home
 from flightctl.link import LinkError, MavLink
 from flightctl.signing import load_signing_key
 from flightctl.params import ParamError, ParamSet
@@ -48,33 +48,13 @@ class CliError(Exception):
     """A bad option: one line on stderr, exit status 2."""
 
 
-def parse_home(text: str) -> Home:
-    """'LAT,LON,ALT' (degrees, degrees, metres AMSL) -> Home; CliError on anything else."""
-    parts = text.split(",")
-    try:
-        lat, lon, alt = (float(x) for x in parts)
-    except ValueError:
-        raise CliError(f"--home wants LAT,LON,ALT (degrees, degrees, metres AMSL), not {text!r}") from None
-    if not (-89.0 <= lat <= 89.0 and -180.0 <= lon <= 180.0 and -500.0 <= alt <= 9000.0):
-        raise CliError(f"--home {text!r} is out of range (lat -89..89, lon -180..180, alt -500..9000 m)")
-    return Home(lat, lon, alt)
-
-
 def home_from(args, environ=None) -> Home:
     """--home, else PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT when set (as PX4 SITL reads them),
-    else PX4 SITL's default home."""
-    if args.home:
-        return parse_home(args.home)
-    env = os.environ if environ is None else environ
-    if any(env.get(k) for k in ("PX4_HOME_LAT", "PX4_HOME_LON", "PX4_HOME_ALT")):
-        d = PX4_SITL_HOME
-        text = ",".join(env.get(k) or str(v) for k, v in (("PX4_HOME_LAT", d.lat_deg), ("PX4_HOME_LON", d.lon_deg),
-                                                           ("PX4_HOME_ALT", d.alt_m)))
-        try:
-            return parse_home(text)
-        except CliError as exc:
-            raise CliError(f"PX4_HOME_LAT/LON/ALT: {exc}") from None
-    return PX4_SITL_HOME
+    else PX4 SITL's default home (flightctl.frames.simulator_home)."""
+    try:
+        return simulator_home(args.home, os.environ if environ is None else environ)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
