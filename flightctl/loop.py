@@ -300,15 +300,8 @@ class FlightLoop:
         simulator still gets its answer (lockstep waits for it): motors off when disarmed, equal
         rotor commands at hover (failsafe: its thrust) when armed."""
         self.unanswered_without_state += 1
-        self._last_sample_clock = self._clock()
         self._watch_alignment(time_usec)
-        if not self.modes.armed:
-            commands = ZERO4
-        else:
-            self._watch_state_age(time_usec)
-            commands = (self._failsafe_commands(time_usec) if self.modes.in_failsafe
-                        else hover_commands(self.params, 1.0))
-        self.transport.send_command(time_usec, commands, self.modes.armed)
+        self._answer_unusable(time_usec, None)
 
     def _answer_refused(self, sample) -> None:
         """A state sample the guard refused (README "Guards") still gets its answer, as a sample
@@ -320,13 +313,24 @@ class FlightLoop:
         last = self.last_time_usec
         if last is not None and time_usec <= last:
             return  # not newer than the last one answered: stale, counted by the transport
+        self.refused_answered += 1
+        self._answer_unusable(time_usec, self._last_commands)
+
+    def _answer_unusable(self, time_usec: int, flying_commands) -> None:
+        """The answer to a sample without a usable state: motors off when disarmed; armed, the
+        failsafe's commands once the state is lost (on the samples' clock too), else
+        ``flying_commands`` (None: equal rotor commands at hover thrust)."""
         self._last_sample_clock = self._clock()
         if not self.modes.armed:
             commands = ZERO4
         else:
             self._watch_state_age(time_usec)
-            commands = self._failsafe_commands(time_usec) if self.modes.in_failsafe else self._last_commands
-        self.refused_answered += 1
+            if self.modes.in_failsafe:
+                if self._failsafe_since_usec is None:
+                    self._failsafe_since_usec = time_usec
+                self._last_commands = commands = self._failsafe_thrust((time_usec - self._failsafe_since_usec) * 1e-6)
+            else:
+                commands = flying_commands if flying_commands is not None else hover_commands(self.params, 1.0)
         self.transport.send_command(time_usec, commands, self.modes.armed)
 
     def _watch_state_age(self, time_usec: int) -> None:
@@ -339,17 +343,12 @@ class FlightLoop:
         if age > self.params["FS_STATE_T"]:
             self._lose_state(self._clock(), age)
 
-    def _failsafe_commands(self, time_usec: int):
-        """Equal rotor commands at hover thrust for FS_HOLD_T of sample time, then FS_DESC_THR of
-        it (as :meth:`_failsafe_tick` on the wall clock)."""
+    def _failsafe_thrust(self, in_failsafe_s: float):
+        """The state-loss failsafe's rotor commands ``in_failsafe_s`` into it: equal, at hover
+        thrust for FS_HOLD_T (none with FS_STATE_ACT 1: descend at once), then FS_DESC_THR of it."""
         p = self.params
-        if self._failsafe_since_usec is None:
-            self._failsafe_since_usec = time_usec
         hold_s = 0.0 if int(p["FS_STATE_ACT"]) == 1 else p["FS_HOLD_T"]
-        held = (time_usec - self._failsafe_since_usec) * 1e-6 < hold_s
-        commands = hover_commands(p, 1.0 if held else float(p["FS_DESC_THR"]))
-        self._last_commands = commands
-        return commands
+        return hover_commands(p, 1.0 if in_failsafe_s < hold_s else float(p["FS_DESC_THR"]))
 
     def _watch_alignment(self, time_usec: int) -> None:
         """Say once, loudly, when the estimator cannot align because the vehicle is not at rest
@@ -754,15 +753,12 @@ class FlightLoop:
         """Equal rotor commands at hover thrust for FS_HOLD_T, then the descent thrust."""
         if now < self._next_failsafe_s:
             return
-        p = self.params
         self._next_failsafe_s = max(self._next_failsafe_s + 1.0 / self.options.rate_hz, now)
         if self.failsafe_reaction_s is None:
             self.failsafe_reaction_s = now - self._last_state_clock
-        hold_s = 0.0 if int(p["FS_STATE_ACT"]) == 1 else p["FS_HOLD_T"]  # 1: descend at once
-        fraction = 1.0 if now - self._failsafe_since < hold_s else float(p["FS_DESC_THR"])
         # stamped with the last sample's time: a real-time simulator applies the newest command and
         # takes the next sample's answer after it; a lockstep one, waiting for that answer, ignores it
-        self._last_commands = commands = hover_commands(p, fraction)
+        self._last_commands = commands = self._failsafe_thrust(now - self._failsafe_since)
         self.transport.send_command(self.last_time_usec, commands, self.armed)
         self.failsafe_commands += 1
 
