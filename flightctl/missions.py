@@ -50,29 +50,11 @@ class AtStart:
         return Step(here, (here[0] + 1.0, here[1], here[2]), 1.0, self.duration)
 
 
-class AboveHome:
-    """``mission`` flown up from home: every point raised by ``home_z``, the height of the local
-    frame at which the vehicle armed on the ground (PX4 sets its home there, and a mission's
-    altitudes are relative to it).  An estimator's local origin need not be the ground: EKF2's
-    height is continuous through its GPS origin (initReference), so the ground a vehicle rests on
-    reads whatever height the filter had reached by then.  Without this a mission that ends at
-    0 m would end below (or above) the ground the vehicle took off from."""
-
-    def __init__(self, mission, home_z: float):
-        self.mission, self.home_z = mission, float(home_z)
-        self.duration = mission.duration
-
-    def sample(self, t: float):
-        r = self.mission.sample(t)
-        x, y, z = r.position
-        return Reference((x, y, z + self.home_z), r.velocity, r.acceleration, r.jerk, r.snap, r.yaw,
-                         r.yaw_rate, r.yaw_acceleration)
-
-
 class Translated:
-    """``mission`` moved by ``offset`` (x, y, z, m): an airborne start on a state whose local
-    origin is the vehicle's first position (the truth: PX4 too takes its first HIL_STATE_QUATERNION
-    as the origin) flies the mission from where the vehicle is."""
+    """``mission`` moved by ``offset`` (x, y, z, m).  An airborne start on a state whose local
+    origin is the vehicle's first position (the truth of a simulator flightctl did not start: PX4
+    too takes its first HIL_STATE_QUATERNION as the origin) flies the mission from where the
+    vehicle is; :class:`AboveHome` raises it to home."""
 
     def __init__(self, mission, offset):
         self.mission, self.offset = mission, tuple(float(v) for v in offset)
@@ -83,6 +65,19 @@ class Translated:
         (x, y, z), (dx, dy, dz) = r.position, self.offset
         return Reference((x + dx, y + dy, z + dz), r.velocity, r.acceleration, r.jerk, r.snap, r.yaw,
                          r.yaw_rate, r.yaw_acceleration)
+
+
+class AboveHome(Translated):
+    """``mission`` flown up from home: every point raised by ``home_z``, the height of the local
+    frame at which the vehicle armed on the ground (PX4 sets its home there, and a mission's
+    altitudes are relative to it).  An estimator's local origin need not be the ground: EKF2's
+    height is continuous through its GPS origin (initReference), so the ground a vehicle rests on
+    reads whatever height the filter had reached by then.  Without this a mission that ends at
+    0 m would end below (or above) the ground the vehicle took off from."""
+
+    def __init__(self, mission, home_z: float):
+        super().__init__(mission, (0.0, 0.0, home_z))
+        self.home_z = float(home_z)
 
 
 class Truncated:
