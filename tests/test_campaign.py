@@ -4,6 +4,7 @@ command starts, and an existing cluster through --scheduler)."""
 import csv
 import hashlib
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -368,13 +369,15 @@ def test_changed_threshold_rewrites_the_report_without_flying(reference, tmp_pat
 
 @pytest.mark.e2e
 def test_interrupted_command_resumes(reference, cluster, tmp_path):
-    """SIGINT (Ctrl-C) to the real command while it flies: it stops cleanly (its LocalCluster
-    closed), and the same command started again finishes with the same table."""
+    """SIGINT to the real command's process group while it flies, as a terminal's Ctrl-C sends it:
+    it stops cleanly (its LocalCluster closed, no worker's traceback), and the same command started
+    again finishes with the same table."""
     out = tmp_path / "out"
     results = out / "results.jsonl"
     cmd = [sys.executable, "-m", "sim_bridge.harness.campaign", str(reference["spec"]), "--out", str(out),
            "--workers", "1", "--quiet", "--no-figures"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -382,14 +385,14 @@ def test_interrupted_command_resumes(reference, cluster, tmp_path):
             if results.exists() and len(results.read_text().splitlines()) >= 1 + 1:
                 break
             time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)  # the driver and its worker processes, as Ctrl-C does
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == campaign.EXIT_INTERRUPTED, err
-    assert "run the same command again to resume" in err
+    assert "run the same command again to resume" in err and "Traceback" not in err, err
     stored = len(results.read_text().splitlines()) - 1
     assert 1 <= stored < 20
     assert campaign.main([str(reference["spec"]), "--out", str(out), "--scheduler",
