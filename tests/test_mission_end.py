@@ -247,3 +247,7 @@ def test_a_csv_that_lands_on_raw_sensors_completes_its_landing_not_a_saturation_
     assert [m[1] for m in s["mode_history"]][-2:] == ["land", "disarmed"] and s["end"] == "completed"
     assert s["saturation_fraction"] == pytest.approx(0.00693, rel=0.05)  # measured 0.6934 % (lockstep: deterministic)
     assert s["rmse_position"] == pytest.approx(0.07329, rel=0.02)
+    # sim_bridge counts in the air too, by its own ground contact: the rotors at zero after the true
+    # touchdown are none of its saturation (before: 13.8 % of all its commanded steps)
+    sim_saturation = float(proc.stdout.split("saturation fraction", 1)[1].split()[0])
+    assert sim_saturation < 1e-3
