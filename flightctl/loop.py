@@ -67,6 +67,7 @@ NOT_AT_REST_WARN_US = 2_000_000   # the estimator unaligned and the vehicle movi
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
             Mode.HOLD: mavlink.MAV_SEVERITY_WARNING}
 ZERO4 = [0.0, 0.0, 0.0, 0.0]
+_MISSION = Mode.MISSION  # a plain global on the per-step path (an Enum member's attribute costs 0.2 us)
 LANDING_PHASE_M = 0.5  # a mission that ends on the ground is landing once its reference is this low (m, up from home)
 STEP_KIND = {"ekf": "sensors", "odometry": "odometry", "truth": "truth"}
 
@@ -442,8 +443,8 @@ class FlightLoop:
         # the land detector on this step's state and command (PX4 runs it on the thrust setpoint)
         was_landed = land.state.landed
         climb = reference.velocity[2]
-        if (self._mission_ends_on_ground and flown_mode is Mode.MISSION and liftoff_z is None
-                and reference.position[2] - self.home_z <= LANDING_PHASE_M):
+        if (reference.position[2] - self.home_z <= LANDING_PHASE_M and self._mission_ends_on_ground
+                and flown_mode is _MISSION and liftoff_z is None):  # the height first: false in flight
             # the plan's landing: its reference has reached the ground and comes to rest there, but a
             # vehicle on its legs, or on an estimate a few cm off, is still descending to it, as a
             # PX4 mission's NAV_LAND descends until the land detector says landed
