@@ -15,7 +15,7 @@ limit ends with a landing.  SIGINT/SIGTERM in the air lands first (FS_TERM_ACT).
 exit status: 0 mission completed (flown within the FLT_ limits, landed, disarmed), landed or
 disarmed on command; 2 bad option, parameter file or mission; 3 vehicle lost (no state for
 FS_LOST_T, the simulator exited, the link closed); 4 the bundled sim_bridge failed; 5 the flight
-was ended by a failsafe; 6 the mission was flown beyond the FLT_ limits (error, saturation);
+was ended by a failsafe, or never armed (arming refused for 60 s); 6 the mission was flown beyond the FLT_ limits (error, saturation);
 128+N stopped by signal N (130 SIGINT, 143 SIGTERM) after FS_TERM_ACT's action.
 """
 from __future__ import annotations
@@ -127,7 +127,10 @@ class BundledSim:
             return None
         self._relay.join(timeout=1.0)
         said = next((line for line in reversed(self.last_lines) if line.strip()), "")
-        return f"sim_bridge exited with status {self.proc.returncode}" + (f": {said}" if said else "")
+        code = self.proc.returncode
+        how = f"was killed by {signal.Signals(-code).name}" if code < 0 and -code in signal.valid_signals() \
+            else f"exited with status {code}"
+        return f"sim_bridge {how}" + (f": {said}" if said else "")
 
 
 def bundled_sim_home(args, environ=None):
@@ -253,11 +256,17 @@ def prepare_flight(args):
     sim_args = [a for a in args.sim_args if a != "--"]
     if sim_args and not args.with_sim:
         raise UsageError(f"options after -- ({' '.join(sim_args)}) are the bundled sim_bridge's: they need --with-sim")
-    for own in ("--udp", "--tcp", "--lockstep", "--rate", "--signing-key", "--params"):
+    for own in ("--udp", "--tcp", "--lockstep", "--rate", "--signing-key", "--params", "--duration",
+                "--start-mission", "--frame"):
         if any(a == own or a.startswith(own + "=") for a in sim_args):
-            instead = {"--params": "--sim-params"}.get(own, own)
+            instead = {"--params": "--sim-params", "--start-mission": "--mission"}.get(own, own)
             raise UsageError(f"{own} after --: flightctl sets the bundled sim_bridge's {own} itself "
                              f"(give flightctl's {instead})")
+    sensors = next((a.split("=", 1)[1] if "=" in a else (sim_args[i + 1] if i + 1 < len(sim_args) else "")
+                    for i, a in enumerate(sim_args) if a == "--sensors" or a.startswith("--sensors=")), None)
+    if args.est == "odometry" and sensors is not None and sensors.startswith("raw"):
+        raise UsageError(f"--est odometry flies on ODOMETRY, which sim_bridge does not send with --sensors {sensors}"
+                         " (raw sensors only, as Gazebo): give --est ekf")
     if args.sim_params:  # sim_bridge checks its values when it starts (flightctl does not read them)
         cli_args.check_input_file("--sim-params", args.sim_params)
     params = default_params()

@@ -181,14 +181,14 @@ def ned_to_geodetic(pos_ned_m: Vec3, home: Home = PX4_SITL_HOME) -> Vec3:
     lat0 = math.radians(home.lat_deg)
     lat = home.lat_deg + math.degrees(pos_ned_m[0] / EARTH_RADIUS_M)
     lon = home.lon_deg + math.degrees(pos_ned_m[1] / (EARTH_RADIUS_M * math.cos(lat0)))
-    return (lat, lon, home.alt_m - pos_ned_m[2])
+    return (lat, math.remainder(lon, 360.0), home.alt_m - pos_ned_m[2])  # lon in [-180, 180]: across the antimeridian
 
 
 def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, home: Home = PX4_SITL_HOME) -> Vec3:
     """(lat deg, lon deg, alt m AMSL) to local NED metres about ``home`` (inverse of the above)."""
     lat0 = math.radians(home.lat_deg)
     north = math.radians(lat_deg - home.lat_deg) * EARTH_RADIUS_M
-    east = math.radians(lon_deg - home.lon_deg) * EARTH_RADIUS_M * math.cos(lat0)
+    east = math.radians(math.remainder(lon_deg - home.lon_deg, 360.0)) * EARTH_RADIUS_M * math.cos(lat0)  # the short way
     return (north, east, home.alt_m - alt_m)
 
 

@@ -5,7 +5,9 @@ finite, its attitude quaternion is not unit within FS_Q_TOL (accepted ones are n
 body rate is beyond the gyro range FS_GYRO_MAX (per axis, as a gyro saturates), it is farther
 from the local origin or faster than any flight (POSITION_LIMIT_M, VELOCITY_LIMIT_MPS), or its
 position jumped from the previous accepted sample by more than FS_POS_JUMP beyond what the
-velocity explains.  Each rejection is counted by reason in :attr:`SampleGuard.rejected`.
+velocity explains.  An IMU sample (raw sensors) beyond the sensors' range, a rate beyond
+FS_GYRO_MAX or a specific force beyond ACCEL_RANGE_MPS2 on any axis, never reaches the estimator
+(:meth:`SampleGuard.imu_problem`).  Each rejection is counted by reason in :attr:`SampleGuard.rejected`.
 
 Controller: :func:`guarded_step` is the controller's step as every way of flying takes it (the
 MAVLink flight loop and the in-process harness alike, through flightctl.loop.FlightLoop): when
@@ -21,14 +23,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from flightctl.constants import GRAVITY_MPS2, POSITION_LIMIT_M
+from flightctl.constants import ACCEL_RANGE_MPS2, GRAVITY_MPS2, POSITION_LIMIT_M
 from flightctl.control.types import measurement_problem
 from flightctl.geometry import motor_curve_from_params
 
 VELOCITY_LIMIT_MPS = 100.0    # faster than any flight of this vehicle
 _P2, _V2 = POSITION_LIMIT_M ** 2, VELOCITY_LIMIT_MPS ** 2  # the checks compare squares (a NaN fails them)
 REASONS = ("non_finite", "unsupported_frame", "quaternion", "rate_range", "position_range",
-           "velocity_range", "position_jump")
+           "velocity_range", "position_jump", "imu_gyro_range", "imu_accel_range")
 
 
 class SampleGuard:
@@ -45,6 +47,19 @@ class SampleGuard:
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
+
+    def imu_problem(self, imu) -> str:
+        """'' or why an IMU sample (finite: sensor_input checked) is beyond the sensors' range: a
+        rate beyond FS_GYRO_MAX (the gyro's range) or a specific force beyond ACCEL_RANGE_MPS2 (any
+        accelerometer's) on an axis: a broken sensor, whose integration would wreck the estimate."""
+        g, a = self.params["FS_GYRO_MAX"], ACCEL_RANGE_MPS2
+        gx, gy, gz = imu.gyro
+        ax, ay, az = imu.accel
+        if not (-g <= gx <= g and -g <= gy <= g and -g <= gz <= g):
+            return self._refuse("imu_gyro_range")
+        if not (-a <= ax <= a and -a <= ay <= a and -a <= az <= a):
+            return self._refuse("imu_accel_range")
+        return ""
 
     def check(self, sample) -> str:
         """'' and the sample accepted (quaternion normalised in place), or the reason it is not."""

@@ -37,12 +37,16 @@ run on the transport's clock (wall clock over MAVLink, simulated time in process
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
 from flightctl.control.quad import QuadController
+from flightctl import frames
+from flightctl.constants import ACCEL_RANGE_MPS2, GRAVITY_MPS2
+from flightctl.estimation.params import declination_warning
 from flightctl.guards import SampleGuard, guarded_step, hover_commands
 from flightctl.land_detector import LandDetector
 from flightctl.link import LinkClosedError, mavlink
@@ -51,7 +55,7 @@ from flightctl.missions import (ENDS_ON_GROUND_M, HoldHere, LandHere, land_ramp_
                                 resolve_at_start, takeoff_trajectory)
 from flightctl.modes import (FORCED_IN_AIR, Facts, Mode, ModeMachine, arming_refusal, is_airborne_start,
                              level_and_still, parameter_problems)
-from flightctl.sensor_input import SensorSample, TruthSample
+from flightctl.sensor_input import SensorSample, TruthSample, UnusableSample
 from flightctl.trajectory import Envelope
 from flightctl.state_source import TruthScore, make_source
 
@@ -63,6 +67,12 @@ ALIVE_CHECK_S = 0.1
 LIFTOFF_CLIMB_M = 0.1      # a ground start adapts nothing until the vehicle has climbed this far from its rest
 AUTO_ARM_RETRY_S = 0.5      # a ground start whose arming is refused tries again this often ...
 AUTO_ARM_WAIT_S = 60.0      # ... for this long (flight time), then gives up
+# the failsafe's hover thrust, learned from the accelerometer (_failsafe_thrust): the fraction of the
+# error taken per sample (about 0.2 s at 250 Hz), the specific force below which there is nothing to
+# learn from (falling free), and the bounds of the correction to VEH_MASS's hover thrust
+FAILSAFE_LEARN_GAIN = 0.02
+FAILSAFE_MIN_FORCE_G = 0.2
+FAILSAFE_SCALE_MIN, FAILSAFE_SCALE_MAX = 0.1, 2.0
 NOT_AT_REST_WARN_US = 2_000_000   # the estimator unaligned and the vehicle moving this long: said once
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
             Mode.HOLD: mavlink.MAV_SEVERITY_WARNING}
@@ -87,6 +97,11 @@ class LoopOptions:
 def default_controller(params):
     """The NN + DO controller of the parameters (flightctl.control.quad)."""
     return QuadController(params)
+
+
+def _without_figures(text: str) -> str:
+    """``text`` with its numbers blanked: the same reason with a new figure is no news."""
+    return re.sub(r"[-+]?\d[\d.]*", "#", text or "")
 
 
 class FlightLoop:
@@ -129,6 +144,9 @@ class FlightLoop:
         self.refused_answered = 0                   # refused state samples answered (last or failsafe command)
         self._moving_since_us = None                # the estimator unaligned and the vehicle not at rest
         self._warned_not_at_rest = False
+        self._warned_no_mag = False
+        self._first_unaligned_us = None
+        self._mission_placed = self._start_relative = False
         self._origin_sent = None                    # the local origin last told the vehicle (GPS_GLOBAL_ORIGIN)
         self._landed_since: float | None = 0.0      # loop time since which the detector says landed
         self._ground_since = 0.0                    # loop time GROUND was entered
@@ -156,7 +174,15 @@ class FlightLoop:
         self._last_state_clock: float | None = None
         self._last_sample_clock: float | None = None  # of any sample, usable or not (FS_LOST_T: the vehicle gone)
         self._last_commands = ZERO4       # the last rotor commands sent: repeated for a refused sample
-        self._failsafe_since_usec = None  # the sample time the failsafe's answers to refused samples began
+        # the failsafe's time on the samples' clock while it answers unusable samples, and the state's
+        # age on it: each sums the clock's forward steps only (a simulator's clock may go back)
+        self._failsafe_elapsed_s = self._failsafe_prev_usec = None
+        self._age_from_usec = self._age_prev_usec = None
+        self._age_s = 0.0
+        self._warned_clock_back = False
+        self._failsafe_thrust_scale = 1.0  # the accelerometer's correction to VEH_MASS's hover thrust (a flight's)
+        self._last_imu = None              # the newest raw IMU sample (estimation.types.ImuSample)
+        self._said_final_failsafe = False
         self._state_lost = False
         self._lost_since = 0.0
         self._failsafe_since = self._next_failsafe_s = None
@@ -209,7 +235,14 @@ class FlightLoop:
         if not flags.healthy:
             return flags.reason or "not healthy"
         if flags.dead_reckoning or not flags.gps_pos:
-            return "no GPS position yet (EKF2_GPS_CHECK, EKF2_REQ_GPS_H)"
+            reader = getattr(self.transport, "input", None)
+            if reader is not None and not reader.counts["HIL_GPS"]:
+                return "no GPS position yet: no HIL_GPS has arrived"
+            if reader is not None and reader.unusable["no_3d_fix"] == reader.counts["HIL_GPS"]:
+                return f"no GPS position yet: every HIL_GPS so far ({reader.counts['HIL_GPS']}) without a 3D fix"
+            failing = self.state_source.estimator.gps_check_failures(enabled_only=True)
+            return ("no GPS position yet (EKF2_GPS_CHECK, EKF2_REQ_GPS_H)"
+                    + (f": failing {', '.join(failing)}" if failing else ": checks passing, not yet for EKF2_REQ_GPS_H"))
         return ""
 
     def _event(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, to_gcs: bool = True) -> None:
@@ -267,7 +300,7 @@ class FlightLoop:
                 self.controller.reset()  # its observer is stale after the gap
         elif new is Mode.FAILSAFE:
             self._failsafe_since = self._next_failsafe_s = self._clock()
-            self._failsafe_since_usec = None
+            self._failsafe_elapsed_s = self._failsafe_prev_usec = None
         elif new is Mode.DISARMED:
             if self.controller is not None:
                 self.controller.reset()
@@ -288,6 +321,15 @@ class FlightLoop:
             if kind is TruthSample:
                 self.truth_score.truth(item, source)
                 if source.name != "truth":
+                    continue
+            elif kind is UnusableSample:
+                self._answer_unusable_sample(item)
+                continue
+            elif kind is SensorSample:
+                self._last_imu = item.imu  # its accelerometer: the failsafe's thrust feedback
+                problem = self.guard.imu_problem(item.imu)
+                if problem:  # beyond the sensors' range: never reaches the estimator
+                    self._answer_unusable_sample(UnusableSample(item.time_usec, problem))
                     continue
             state = source.accept(item)
             if state is not None:
@@ -317,6 +359,23 @@ class FlightLoop:
         self.refused_answered += 1
         self._answer_unusable(time_usec, self._last_commands)
 
+    def _answer_unusable_sample(self, item) -> None:
+        """A step sample that gives no state (sensor_input.UnusableSample): answered as a refused
+        one is; a clock that went back (a restarted simulator) is said once."""
+        if item.reason == "clock_back":
+            if not self._warned_clock_back:
+                self._warned_clock_back = True
+                newest = self.last_time_usec if self.last_time_usec is not None else item.time_usec
+                self._event(f"the simulator's clock went back from {newest * 1e-6:.3f} s to {item.time_usec * 1e-6:.3f} s"
+                            " (restarted?): from now on its samples are answered but not flown (restart flightctl"
+                            " with the simulator)", mavlink.MAV_SEVERITY_CRITICAL)
+        else:
+            last = self.last_time_usec
+            if last is not None and item.time_usec <= last:
+                return  # not newer than the last one answered: stale
+        self.refused_answered += 1
+        self._answer_unusable(item.time_usec, self._last_commands)
+
     def _answer_unusable(self, time_usec: int, flying_commands) -> None:
         """The answer to a sample without a usable state: motors off when disarmed; armed, the
         failsafe's commands once the state is lost (on the samples' clock too), else
@@ -327,35 +386,71 @@ class FlightLoop:
         else:
             self._watch_state_age(time_usec)
             if self.modes.in_failsafe:
-                if self._failsafe_since_usec is None:
-                    self._failsafe_since_usec = time_usec
-                self._last_commands = commands = self._failsafe_thrust((time_usec - self._failsafe_since_usec) * 1e-6)
+                prev = self._failsafe_prev_usec
+                if prev is None:
+                    self._failsafe_elapsed_s = 0.0
+                elif time_usec > prev:
+                    self._failsafe_elapsed_s += (time_usec - prev) * 1e-6
+                self._failsafe_prev_usec = time_usec
+                self._last_commands = commands = self._failsafe_thrust(self._failsafe_elapsed_s, time_usec)
             else:
                 commands = flying_commands if flying_commands is not None else hover_commands(self.params, 1.0)
         self.transport.send_command(time_usec, commands, self.modes.armed)
 
     def _watch_state_age(self, time_usec: int) -> None:
         """The state watchdog (FS_STATE_T) on the samples' clock: the time since the last sample
-        acted on, while samples without a usable state keep arriving."""
+        acted on, while samples without a usable state keep arriving (the clock's forward steps:
+        after a simulator's clock went back its samples still age the state)."""
         last = self.last_time_usec
         if last is None or self._state_lost:
             return
-        age = (time_usec - last) * 1e-6
-        if age > self.params["FS_STATE_T"]:
-            self._lose_state(self._clock(), age)
+        if self._age_from_usec != last:  # a sample acted on since: the age counts from it
+            self._age_from_usec = self._age_prev_usec = last
+            self._age_s = 0.0
+        if time_usec > self._age_prev_usec:
+            self._age_s += (time_usec - self._age_prev_usec) * 1e-6
+        self._age_prev_usec = time_usec
+        if self._age_s > self.params["FS_STATE_T"]:
+            self._lose_state(self._clock(), self._age_s)
 
-    def _failsafe_thrust(self, in_failsafe_s: float):
+    def _failsafe_thrust(self, in_failsafe_s: float, sample_usec: Optional[int] = None):
         """The state-loss failsafe's rotor commands ``in_failsafe_s`` into it: equal, at hover
-        thrust for FS_HOLD_T (none with FS_STATE_ACT 1: descend at once), then FS_DESC_THR of it."""
+        thrust for FS_HOLD_T (none with FS_STATE_ACT 1: descend at once), then FS_DESC_THR of it.
+        The hover thrust is VEH_MASS's, corrected by the accelerometer where there is one (raw
+        sensors: the IMU sample of ``sample_usec``, fresh though the state is not usable): the
+        specific force's magnitude is the thrust over the true mass whatever the attitude, so a
+        vehicle lighter than its parameters say descends too, and on the ground (the ground's
+        reaction reads 1 g) the thrust winds down."""
         p = self.params
         hold_s = 0.0 if int(p["FS_STATE_ACT"]) == 1 else p["FS_HOLD_T"]
-        return hover_commands(p, 1.0 if in_failsafe_s < hold_s else float(p["FS_DESC_THR"]))
+        fraction = 1.0 if in_failsafe_s < hold_s else float(p["FS_DESC_THR"])
+        imu = self._last_imu
+        if sample_usec is not None and imu is not None and imu.time_usec == sample_usec:
+            fx, fy, fz = imu.accel
+            magnitude = math.sqrt(fx * fx + fy * fy + fz * fz)
+            if FAILSAFE_MIN_FORCE_G * GRAVITY_MPS2 < magnitude <= ACCEL_RANGE_MPS2:  # not falling free, not broken
+                error = fraction * GRAVITY_MPS2 / magnitude - 1.0
+                scale = self._failsafe_thrust_scale * (1.0 + FAILSAFE_LEARN_GAIN * error)
+                self._failsafe_thrust_scale = min(max(scale, FAILSAFE_SCALE_MIN), FAILSAFE_SCALE_MAX)
+        return hover_commands(p, fraction * self._failsafe_thrust_scale)
 
     def _watch_alignment(self, time_usec: int) -> None:
-        """Say once, loudly, when the estimator cannot align because the vehicle is not at rest
-        (a simulator that starts in the air, or a vehicle moved): flightctl stays disarmed."""
+        """Say once, loudly, when the estimator cannot align: the vehicle is not at rest (a
+        simulator that starts in the air, or a vehicle moved), or HIL_SENSOR carries no
+        magnetometer (the heading's reference); flightctl stays disarmed."""
         est = getattr(self.state_source, "estimator", None)
-        if est is None or self._warned_not_at_rest or est.aligned:
+        if est is None or est.aligned:
+            return
+        if self._first_unaligned_us is None:
+            self._first_unaligned_us = time_usec
+        reader = getattr(self.transport, "input", None)
+        if (not self._warned_no_mag and reader is not None and time_usec - self._first_unaligned_us > NOT_AT_REST_WARN_US
+                and "mag" in reader.missing_for("ekf")):
+            self._warned_no_mag = True
+            self._event("estimator: HIL_SENSOR carries no magnetometer (no mag bits in fields_updated), so it cannot"
+                        " align its heading and flightctl stays disarmed; fly on ODOMETRY (--est odometry) or on"
+                        " the truth (--est truth) with such a simulator", mavlink.MAV_SEVERITY_WARNING)
+        if self._warned_not_at_rest:
             return
         if est.flags.at_rest:
             self._moving_since_us = None
@@ -365,7 +460,8 @@ class FlightLoop:
         elif time_usec - self._moving_since_us > NOT_AT_REST_WARN_US:
             self._warned_not_at_rest = True
             self._event("estimator: the vehicle is not at rest (started in the air, or moving), so it cannot"
-                        " align and flightctl stays disarmed; start the simulator on the ground with raw sensors"
+                        " align and flightctl stays disarmed until it is at rest (a vehicle that falls to the ground, then aligns"
+                        " there); start the simulator on the ground with raw sensors"
                         " (sim_bridge --sensors raw --start ground) or fly on its ODOMETRY (--est odometry)",
                         mavlink.MAV_SEVERITY_WARNING)
 
@@ -408,7 +504,13 @@ class FlightLoop:
         if self._state_lost:  # decided on this sample's state and time
             self._state_lost = False
             self._event(f"state back after {clock_now - self._lost_since:.3f} s")
-            self.modes.on_state_back(self._facts(sample))
+            if self.modes.on_state_back(self._facts(sample)) and not self._said_final_failsafe:
+                self._said_final_failsafe = True
+                self._event("the state was lost twice in this flight: the failsafe's descent goes on to the ground",
+                            mavlink.MAV_SEVERITY_CRITICAL)
+        if self.modes.in_failsafe:  # the state is back, the failsafe goes on (a second loss)
+            self._failsafe_step(sample, t)
+            return
         measurement = sample.measurement
         modes = self.modes
         trajectory = self.trajectory
@@ -472,6 +574,11 @@ class FlightLoop:
             self._origin_sent = origin
             if origin is not None:
                 transport.send_origin(origin)
+                if self.state_source.name == "ekf":
+                    warning = declination_warning(self.params, origin)
+                    if warning:
+                        self._event(f"estimator: {warning}", mavlink.MAV_SEVERITY_WARNING)
+                    self._place_mission(origin)
         transport.send_step(time_usec, reference, commands, modes.armed, scored)
         self._last_commands = commands
         if timed:
@@ -515,8 +622,43 @@ class FlightLoop:
         if t >= self._next_progress_t:
             self._next_progress_t += self.options.progress_period_s
             if not self.options.quiet:
-                print(f"flightctl: t = {t:5.1f} s  {modes.mode}  position error {math.dist(p, r):.3f} m",
-                      file=sys.stderr, flush=True)
+                error = f"position error {math.dist(p, r):.3f} m" if modes.flying else "motors off"
+                print(f"flightctl: t = {t:5.1f} s  {modes.mode}  {error}", file=sys.stderr, flush=True)
+
+    def _failsafe_step(self, sample, t: float) -> None:
+        """A state sample in the failsafe's final descent: answered with the failsafe's thrust, and
+        the land detector run on it, which ends the descent (COM_DISARM_LAND after it says landed)."""
+        self._answer_unusable(sample.time_usec, None)
+        land = self.land
+        was_landed = land.state.landed
+        landed = land.update(t, True, sample.measurement, land.total_thrust(self._last_commands),
+                             -float(self.params["MPC_LAND_SPEED"])).landed
+        if landed and not was_landed:
+            self._landed_since = t
+        elif not landed:
+            self._landed_since = None
+        if landed and self._landed_since is not None and t - self._landed_since >= float(self.params["COM_DISARM_LAND"]):
+            self.modes.on_failsafe_landed()
+        if self._flown and not self.modes.armed:
+            self._finish(self._end_of_flight())
+
+    def _place_mission(self, origin) -> None:
+        """The estimator's local origin is its first good GPS fix, where the vehicle stands, not
+        the simulator's home that a mission's coordinates are about (LoopOptions.truth_origin:
+        a bundled sim_bridge starts the vehicle below the mission's first point, not at home).
+        Before arming, a mission not placed at the vehicle (hover, step) is moved horizontally by
+        the home's place in the estimator's frame (heights: AboveHome at the takeoff)."""
+        home = self.options.truth_origin
+        if home is None or self._mission_placed or self.modes.armed or self._flown or self._start_relative:
+            return
+        self._mission_placed = True
+        north, west, _ = frames.vec_ned_to_nwu(frames.geodetic_to_ned(home.lat_deg, home.lon_deg, home.alt_m, origin))
+        old = self.mission
+        inner = old.mission if self._mission_truncated else old
+        moved = Translated(inner, (north, west, 0.0))
+        self.mission = Truncated(moved, old.duration) if self._mission_truncated else moved
+        if self.trajectory is old:
+            self.trajectory = self.mission
 
     def _fly_from_here(self, position) -> None:
         """An airborne start on the truth, whose local origin is the first sample (PX4's too):
@@ -536,7 +678,9 @@ class FlightLoop:
         the checks) and takes off unless LoopOptions.auto_arm is off."""
         self.source = sample.source
         position = sample.measurement.position
-        self.mission = resolve_at_start(self.mission, position)
+        resolved = resolve_at_start(self.mission, position)
+        self._start_relative = resolved is not self.mission  # hover, step: placed where the vehicle is
+        self.mission = resolved
         end = self.mission.sample(self.mission.duration).position
         self._mission_ends_on_ground = end[2] <= ENDS_ON_GROUND_M  # the plan lands: its end is a landing
         self._mission_truncated = isinstance(self.mission, Truncated)
@@ -597,7 +741,7 @@ class FlightLoop:
         elif t >= AUTO_ARM_WAIT_S:
             self._auto_arm_pending = False
             self._finish("arming_refused", f"gave up arming after {AUTO_ARM_WAIT_S:.0f} s: {why}")
-        elif why != self._auto_arm_why:
+        elif _without_figures(why) != _without_figures(self._auto_arm_why):  # a new reason, not a new figure
             self._auto_arm_why = why
             self._event(f"waiting to arm: {why}", mavlink.MAV_SEVERITY_NOTICE)
 

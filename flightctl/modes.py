@@ -77,6 +77,7 @@ class Mode(Enum):
 
 
 ARMED = frozenset({Mode.GROUND, Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND, Mode.FAILSAFE})
+FINAL_STATE_LOSSES = 2  # the state lost this often in one flight: the failsafe descends to the ground
 FLYING = frozenset({Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND})  # closed loop on the controller
 SCORED = frozenset({Mode.TAKEOFF, Mode.MISSION})  # the planned flight, which the summary's RMSE scores
 PX4_SUB_MODE = {Mode.DISARMED: PX4_AUTO_LOITER, Mode.GROUND: PX4_AUTO_LOITER, Mode.TAKEOFF: PX4_AUTO_TAKEOFF,
@@ -181,6 +182,11 @@ def parameter_problems(params, rate_hz: float) -> list[str]:
         translational_divider(rate_hz, params["TRN_RATE_HZ"])
     except ValueError as exc:
         problems.append(str(exc))
+    from flightctl.control.model import AttitudeAltitudeModel, nominal_vehicle_from_params
+    try:  # the rotor layout (MOT_FRAME, CA_ROTORn_): an allocation the controller can invert
+        AttitudeAltitudeModel(nominal_vehicle_from_params(params))
+    except ValueError as exc:
+        problems.append(str(exc))
     return problems
 
 
@@ -211,6 +217,7 @@ class ModeMachine:
         self.history: list[tuple[Mode, Mode, str]] = []
         self.mission_completed = False
         self.takeoff_pending = False     # a takeoff asked for in GROUND, waiting for the spool-up
+        self.state_losses = 0            # state-loss failsafes in this flight (FS_STATE_T)
 
     @property
     def mode(self) -> Mode:
@@ -324,17 +331,31 @@ class ModeMachine:
             return
         if facts.landed or self.mode is Mode.GROUND:
             self._go(Mode.DISARMED, "state lost on the ground: disarmed")
-        elif action == STATE_ACT_DESCEND:
-            self._go(Mode.FAILSAFE, "state lost: open-loop descent (FS_STATE_ACT 1)")
         else:
-            self._go(Mode.FAILSAFE, "state lost: hover thrust, then descend")
+            self.state_losses += 1
+            if action == STATE_ACT_DESCEND:
+                self._go(Mode.FAILSAFE, "state lost: open-loop descent (FS_STATE_ACT 1)")
+            else:
+                self._go(Mode.FAILSAFE, "state lost: hover thrust, then descend")
 
-    def on_state_back(self, facts: Facts) -> None:
+    def on_state_back(self, facts: Facts) -> bool:
+        """The state is back after a loss: landed, disarmed; in the air, a landing on it, but after a
+        second loss in one flight the failsafe's descent goes on to the ground (a controller that
+        lost the state twice cannot be trusted with it: a vehicle flown on the wrong parameters,
+        say); True when it does."""
         if self.mode is Mode.FAILSAFE:
             if facts.landed:
                 self._go(Mode.DISARMED, "state back, landed: disarmed")
+            elif self.state_losses >= FINAL_STATE_LOSSES:
+                return True
             else:
                 self._go(Mode.LAND, "state back after a loss: landing")
+        return False
+
+    def on_failsafe_landed(self) -> None:
+        """The land detector, on the state that came back, says the failsafe's descent landed."""
+        if self.mode is Mode.FAILSAFE:
+            self._go(Mode.DISARMED, "landed in the failsafe's descent: disarmed")
 
     def on_gcs_lost(self, action: int) -> None:
         """No ground-station heartbeat for FS_GCS_T (FS_GCS_ACT is ``action``)."""

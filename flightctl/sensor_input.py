@@ -6,10 +6,12 @@ the items they make, each stamped with the simulator's clock (the IMU's ``time_u
 
 - :class:`SensorSample` from each HIL_SENSOR whose accelerometer and gyro fields are marked in
   ``fields_updated`` (one per IMU sample: the step's clock), with its magnetometer and barometer
-  only when their fields are marked (PX4 requires every bit of a group), and the HIL_GPS fixes that
+  only when their fields are marked (PX4 requires every bit of a group; a HIL_SENSOR with only
+  those is no step, its readings come with the next IMU sample), and the HIL_GPS fixes that
   arrived since the previous one, each stamped with the newest IMU time seen when it arrived (as
   PX4 stamps a fix with its own clock on receipt: EKF2 then subtracts EKF2_GPS_DELAY);
 - a :class:`flightctl.messages.StateSample` from each ODOMETRY (an external estimator's output);
+- :class:`UnusableSample` from a HIL_SENSOR without a usable IMU sample (answered, not flown);
 - :class:`TruthSample` from each HIL_STATE_QUATERNION (ground truth in PX4's protocol: never
   flown on unless EST_SOURCE says truth; it scores the flight and the estimator).
 
@@ -49,6 +51,18 @@ class SensorSample:
 
 
 @dataclass(slots=True)
+class UnusableSample:
+    """A step sample that gives no state, still answered (a lockstep simulator waits for the
+    answer) and never flown: a HIL_SENSOR whose IMU fields are not marked or not finite, one
+    beyond the sensors' range (the flight loop's guard), or a sample of a simulator whose clock
+    went back (flightctl.vehicle_io: restarted).  ``reason`` is what the summary counts."""
+
+    time_usec: int
+    reason: str
+    source = "unusable"
+
+
+@dataclass(slots=True)
 class TruthSample:
     """HIL_STATE_QUATERNION: the true state at ``time_usec``, geodetic (lat, lon degrees, alt m
     AMSL), velocity NED (m/s), attitude q body FRD -> NED, body rates FRD (rad/s)."""
@@ -83,9 +97,12 @@ class SimulatorMessages:
         self.first_us = dict.fromkeys(self.KINDS)   # simulator time of each kind's first message
         self.last_us = dict.fromkeys(self.KINDS)
         self.fields_seen = 0                         # every fields_updated bit seen
-        self.unusable = {"non_finite": 0, "unsupported_frame": 0, "no_imu_fields": 0, "no_3d_fix": 0}
+        self.unusable = {"non_finite": 0, "unsupported_frame": 0, "no_imu_fields": 0, "no_3d_fix": 0,
+                         "clock_back": 0}
         self._imu_us: Optional[int] = None           # the newest IMU time seen
         self._gps: list[GpsFix] = []
+        self._pending_mag: Optional[MagSample] = None  # from a HIL_SENSOR without IMU fields
+        self._pending_baro: Optional[BaroSample] = None
 
     def _seen(self, kind: str, time_usec: Optional[int]) -> None:
         self.counts[kind] += 1
@@ -118,21 +135,29 @@ class SimulatorMessages:
         self._seen("HIL_SENSOR", msg.time_usec)
         fields = int(msg.fields_updated)
         self.fields_seen |= fields
-        if fields & FIELDS_IMU != FIELDS_IMU:
-            self.unusable["no_imu_fields"] += 1
-            return None
         t = int(msg.time_usec)
-        accel, gyro = (msg.xacc, msg.yacc, msg.zacc), (msg.xgyro, msg.ygyro, msg.zgyro)
-        if not _finite(accel + gyro):
-            self.unusable["non_finite"] += 1
-            return None
-        self._imu_us = t
         mag = baro = None
         if fields & FIELDS_MAG == FIELDS_MAG:
             field = (msg.xmag, msg.ymag, msg.zmag)
             mag = MagSample(t, field) if _finite(field) else None
         if fields & FIELDS_BARO == FIELDS_BARO:
             baro = BaroSample(t, pressure_hpa=msg.abs_pressure, altitude_m=msg.pressure_alt)
+        if fields & FIELDS_IMU != FIELDS_IMU:
+            # no IMU sample, so no step (PX4 takes each field group on its own): its magnetometer
+            # and barometer come with the next IMU sample
+            self.unusable["no_imu_fields"] += 1
+            self._pending_mag, self._pending_baro = mag or self._pending_mag, baro or self._pending_baro
+            return None
+        accel, gyro = (msg.xacc, msg.yacc, msg.zacc), (msg.xgyro, msg.ygyro, msg.zgyro)
+        if not _finite(accel + gyro):
+            self.unusable["non_finite"] += 1
+            return UnusableSample(t, "non_finite")
+        self._imu_us = t
+        if mag is None and self._pending_mag is not None:
+            mag = self._pending_mag
+        if baro is None and self._pending_baro is not None:
+            baro = self._pending_baro
+        self._pending_mag = self._pending_baro = None
         gps, self._gps = tuple(self._gps), []
         for fix in gps:
             if fix.time_usec is None:  # arrived before any IMU sample: stamped with this one
@@ -188,9 +213,8 @@ class SimulatorMessages:
         """What a state source needs that has not arrived ('' when nothing is missing)."""
         need = {"ekf": ("HIL_SENSOR", "HIL_GPS"), "odometry": ("ODOMETRY",), "truth": ("HIL_STATE_QUATERNION",)}[source]
         missing = [k for k in need if not self.counts[k]]
-        if source == "ekf" and self.counts["HIL_SENSOR"]:
-            for name, bits in (("accel", FIELDS_ACCEL), ("gyro", FIELDS_GYRO), ("mag", FIELDS_MAG),
-                               ("baro", FIELDS_BARO)):
+        if source == "ekf" and self.counts["HIL_SENSOR"]:  # the barometer is not needed (GPS height)
+            for name, bits in (("accel", FIELDS_ACCEL), ("gyro", FIELDS_GYRO), ("mag", FIELDS_MAG)):
                 if self.fields_seen & bits != bits:
                     missing.append(f"HIL_SENSOR {name} fields")
         return ", ".join(missing)

@@ -23,6 +23,9 @@ from flightctl.control.types import Reference, Vec3
 from flightctl.control.types import at_rest as _at_rest
 
 EARTH_RADIUS_M = 6371000.0  # mean radius, the value of PX4's local projection
+MISSION_TIME_LIMIT_S = 1.0e6  # about 11.6 days: longer than any flight of this vehicle
+MIN_LEG_S = 1.0e-3            # a waypoint leg's shortest duration: one control step at 1 kHz
+GROUND_LEG_M = 0.05           # a leg with both ends this low (m, up from home) is on the ground: no sideways
 
 
 def _finite(name: str, value: float) -> float:
@@ -163,6 +166,14 @@ class Waypoints(_Trajectory):
                                  f"{times_s[i]} after {times_s[i - 1]}")
         self.points: tuple[Vec3, ...] = tuple(_vec3(f"positions[{i}]", p) for i, p in enumerate(positions))
         self.labels = tuple(labels) if labels is not None else tuple(f"waypoint {i + 1}" for i in range(len(times_s)))
+        # times a flight can have, legs a controller step can follow (and whose powers stay finite)
+        if not 0.0 <= times_s[0] or times_s[-1] > MISSION_TIME_LIMIT_S:
+            bad = 0 if times_s[0] < 0.0 else len(times_s) - 1
+            raise ValueError(f"{self.labels[bad]}: time {times_s[bad]:g} s is outside 0 .. {MISSION_TIME_LIMIT_S:g} s")
+        for i in range(1, len(times_s)):
+            if times_s[i] - times_s[i - 1] < MIN_LEG_S:
+                raise ValueError(f"{self.labels[i]}: {times_s[i] - times_s[i - 1]:g} s after the previous waypoint:"
+                                 f" a leg lasts at least {MIN_LEG_S:g} s")
         for label, p in zip(self.labels, self.points):  # what the state guard would refuse (flightctl.guards)
             if max(map(abs, p)) > POSITION_LIMIT_M:
                 raise ValueError(f"{label}: position {p} is farther than {POSITION_LIMIT_M / 1e3:g} km from home")
@@ -310,7 +321,9 @@ def load_waypoint_csv(path: str | PathLike) -> Waypoints:
                 raise ValueError(f"{name}:{line_number}: expected {len(header)} values "
                                  f"({','.join(header)}), got {len(fields)}")
             try:
-                values = [float(field) for field in fields]
+                values = [float(field) for field in fields if "_" not in field]  # Python's 1_0 is no number here
+                if len(values) != len(fields):
+                    raise ValueError(text)
             except ValueError:
                 raise ValueError(f"{name}:{line_number}: not a number in {text!r}") from None
             if not all(math.isfinite(v) for v in values):
@@ -327,9 +340,20 @@ def load_waypoint_csv(path: str | PathLike) -> Waypoints:
     if len(times) < 2:
         raise ValueError(f"{name}: needs at least 2 waypoints, got {len(times)}")
     try:
-        return Waypoints(times, positions, yaws if len(header) == 5 else None, labels=labels)
+        return refuse_ground_legs(Waypoints(times, positions, yaws if len(header) == 5 else None, labels=labels))
     except ValueError as error:  # named by its line already, or by the file
         raise ValueError(str(error) if str(error).startswith(name) else f"{name}: {error}") from None
+
+
+def refuse_ground_legs(path: Waypoints) -> Waypoints:
+    """A mission's waypoints, refused (ValueError naming the waypoint) when a leg moves sideways
+    along the ground, both ends at most GROUND_LEG_M up: it would be flown as a skid."""
+    for i in range(1, len(path.points)):
+        (x0, y0, z0), (x1, y1, z1) = path.points[i - 1], path.points[i]
+        if z0 <= GROUND_LEG_M and z1 <= GROUND_LEG_M and math.hypot(x1 - x0, y1 - y0) > GROUND_LEG_M:
+            raise ValueError(f"{path.labels[i]}: the leg to it moves {math.hypot(x1 - x0, y1 - y0):.2f} m along the"
+                             f" ground (both ends at most {GROUND_LEG_M:g} m up): climb first, then move")
+    return path
 
 
 def north_west_m(lat_deg: float, lon_deg: float, home_lat_deg: float,
@@ -380,6 +404,10 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
             plan = json.load(file)
     except json.JSONDecodeError as error:
         raise ValueError(f"{name}: not JSON ({error})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{name}: not a text file (UTF-8 expected)") from None
+    except RecursionError:
+        raise ValueError(f"{name}: not a QGC plan (JSON nested too deeply)") from None
     try:
         items = plan["mission"]["items"]
         home_lat, home_lon, home_alt = (float(v) for v in plan["mission"]["plannedHomePosition"][:3])
@@ -388,6 +416,9 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
     except (KeyError, TypeError, ValueError, IndexError) as error:
         raise ValueError(f"{name}: missing or malformed mission.items / "
                          f"mission.plannedHomePosition ({error!r})") from None
+    if not (-90.0 <= home_lat <= 90.0 and -180.0 <= home_lon <= 180.0 and math.isfinite(home_alt)):
+        raise ValueError(f"{name}: mission.plannedHomePosition {home_lat:g}, {home_lon:g}, {home_alt:g} is not a place"
+                         " (latitude -90..90, longitude -180..180 deg, a finite altitude)")
     times, points, labels = [0.0], [(0.0, 0.0, 0.0)], [f"{name}: home"]
     envelope = envelope or Envelope()
     where = ""
@@ -432,7 +463,7 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
             go_to((north, west, alt))
     if len(points) < 2:
         raise ValueError(f"{name}: the mission goes nowhere from home")
-    return Waypoints(times, points, labels=labels)
+    return refuse_ground_legs(Waypoints(times, points, labels=labels))
 
 
 TRAJECTORIES = ("paper", "hover", "step")  # plus any path ending in .csv or .plan

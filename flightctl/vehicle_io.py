@@ -4,8 +4,10 @@
 :class:`flightctl.link.MavLink` (flightctl.transport states the contract; the in-process harness
 has the other one).  It dispatches each received batch by type (one reader, docs/mavlink.md),
 reads every state message with :class:`flightctl.sensor_input.SimulatorMessages` (the reader the
-in-process transport shares) and drops step items that are not newer than the last one answered
-(``stale_samples``); the flight loop's state source and guard take the rest.  It
+in-process transport shares) and drops step items that are not newer than the newest one answered
+(``stale_samples``); once the simulator's clock went back (restarted), every sample is answered
+and none is flown again (``unusable.clock_back``: the flight loop's state-loss failsafe).  The
+flight loop's state source and guard take the rest.  It
 sends one POSITION_TARGET_LOCAL_NED + HIL_ACTUATOR_CONTROLS datagram per step and remembers it: a
 lockstep sample that comes again well after the answer (the answer was lost, the simulator re-sent
 the sample) is answered again with the same datagram (``resent_answers``), never re-computed.
@@ -19,9 +21,10 @@ from typing import Callable, Optional
 
 from flightctl import messages
 from flightctl.messages import StateSample
-from flightctl.sensor_input import SensorSample, SimulatorMessages, TruthSample
+from flightctl.sensor_input import SensorSample, SimulatorMessages, TruthSample, UnusableSample
 
 RESEND_MIN_S = 0.025        # a repeated sample this long after our answer: the answer was lost
+CLOCK_BACK_US = 500_000     # a step this far behind the newest answered: the simulator's clock went back
 
 
 class MavlinkVehicle:
@@ -42,6 +45,8 @@ class MavlinkVehicle:
         self.input = SimulatorMessages()
         self.stale_samples = self.resent_answers = 0
         self._last_answer = None  # (time_usec, sent monotonic s, messages)
+        self._newest_answer_us = None  # the newest time_usec answered
+        self._clock_went_back = False  # for good: a restarted simulator is not flown again
         self._asked_truth = False
 
     def set_step_kind(self, step_kind: str) -> None:
@@ -79,20 +84,32 @@ class MavlinkVehicle:
         if not self._asked_truth:
             self._ask_for_truth()
         feed, step_type = self.input.feed, self.step_type
-        last = self._last_answer[0] if self._last_answer is not None else last_time_usec
+        newest = self._newest_answer_us if self._newest_answer_us is not None else last_time_usec
         items = []
         for msg, t_ns in received:
             item = feed(msg)
             if item is None:
                 continue
-            if type(item) is step_type:
-                if last is not None and item.time_usec <= last:
-                    self._not_newer(item, t_ns)
+            kind = type(item)
+            if kind is UnusableSample:  # a HIL_SENSOR step without a usable IMU sample: answered
+                if step_type is not SensorSample:
                     continue
-                if items and any(type(i) is step_type and i.time_usec >= item.time_usec for i, _ in items):
+                kind = step_type
+            if self._clock_went_back:
+                if kind is step_type:
+                    item = self._after_clock_back(item, t_ns)
+                    if item is not None:
+                        items.append((item, t_ns))
+                continue  # nor its truth: its times no longer pair with ours
+            if kind is step_type:
+                if newest is not None and item.time_usec <= newest:
+                    item = self._not_newer(item, t_ns, newest)
+                    if item is None:
+                        continue
+                elif items and any(type(i) is not TruthSample and i.time_usec >= item.time_usec for i, _ in items):
                     self.stale_samples += 1
                     continue
-            elif type(item) is not TruthSample:
+            elif kind is not TruthSample:
                 continue  # not what this flight steps on (ODOMETRY beside raw sensors, say)
             items.append((item, t_ns))
         return items
@@ -104,16 +121,41 @@ class MavlinkVehicle:
         self.link.send(mav.command_long_encode(0, 0, messages.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                messages.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 0, 0, 0, 0, 0, 0))
 
-    def _not_newer(self, sample, t_ns: int) -> None:
-        """A sample not newer than the last answered: stale, or a lockstep re-send of it."""
+    def _not_newer(self, sample, t_ns: int, newest: int):
+        """A step sample not newer than the newest answered: a lockstep re-send of the last one
+        (answered again, None), one from a clock that went back by CLOCK_BACK_US or more (a
+        restarted simulator: an UnusableSample, answered but never flown, as the vehicle is not
+        lost while it streams), else stale (None)."""
         last = self._last_answer
-        if (self.lockstep and last is not None and sample.time_usec == last[0]
-                and t_ns * 1e-9 - last[1] > RESEND_MIN_S):
+        t = sample.time_usec
+        if self.lockstep and last is not None and t == last[0] and t_ns * 1e-9 - last[1] > RESEND_MIN_S:
             self.resent_answers += 1
             self.link.send_batch(last[2])
             self._last_answer = (last[0], t_ns * 1e-9, last[2])
+        elif t < newest - CLOCK_BACK_US and (last is None or t != last[0]):
+            self._clock_went_back = True
+            self.input.unusable["clock_back"] += 1
+            return UnusableSample(t, "clock_back")
         else:
             self.stale_samples += 1
+        return None
+
+    def _after_clock_back(self, sample, t_ns: int):
+        """Once the simulator's clock went back, each new step sample is answered but never flown
+        (an UnusableSample; the state-loss failsafe): its clock no longer says how old our estimate
+        is.  A re-send of the last one answered is answered again, a duplicate dropped."""
+        last = self._last_answer
+        t = sample.time_usec
+        if last is not None and t == last[0]:
+            if self.lockstep and t_ns * 1e-9 - last[1] > RESEND_MIN_S:
+                self.resent_answers += 1
+                self.link.send_batch(last[2])
+                self._last_answer = (last[0], t_ns * 1e-9, last[2])
+            else:
+                self.stale_samples += 1
+            return None
+        self.input.unusable["clock_back"] += 1
+        return UnusableSample(t, "clock_back")
 
     # --- out ------------------------------------------------------------------------------------
     def send_step(self, time_usec: int, reference, commands, armed: bool, scored: bool = True) -> None:
@@ -124,7 +166,7 @@ class MavlinkVehicle:
         position, velocity, acceleration = messages.target_fields(reference)
         mask = messages.TARGET_TYPE_MASK_PVA if scored else messages.TARGET_TYPE_MASK_UNSCORED
         self.link.send(self.link.mav.position_target_local_ned_encode(
-            time_usec // 1000, messages.MAV_FRAME_LOCAL_NED, mask,
+            (time_usec // 1000) & 0xFFFFFFFF, messages.MAV_FRAME_LOCAL_NED, mask,  # uint32: wraps at 49.7 days
             *position, *velocity, *acceleration, 0.0, 0.0))
 
     def send_command(self, time_usec: int, commands, armed: bool) -> None:
@@ -136,6 +178,8 @@ class MavlinkVehicle:
         batch = (mav.hil_actuator_controls_encode(time_usec, controls, mode, flags),)
         self.link.send_batch(batch)  # the simulator steps on it
         self._last_answer = (time_usec, time.monotonic(), batch)
+        if self._newest_answer_us is None or time_usec > self._newest_answer_us:
+            self._newest_answer_us = time_usec
 
     def heartbeat(self, mode, armed: bool) -> None:
         """Our HEARTBEAT (flightctl.messages.heartbeat_fields: PX4's mode encoding, CRITICAL in failsafe)."""

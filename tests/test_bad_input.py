@@ -49,6 +49,13 @@ def scratch(tmp_path: Path) -> Path:
     (d / "huge.csv").write_text("t,x,y,z\n0,0,0,1e300\n8,0,0,1\n")
     (d / "binary.csv").write_bytes(bytes(range(128, 256)))
     (d / "bad.plan").write_text("{bad")
+    (d / "long.csv").write_text("t,x,y,z\n0,0,0,2\n40,1,0,2\n1e80,1,0,2\n")
+    (d / "short.csv").write_text("t,x,y,z\n0,0,0,2\n1e-200,1,0,2\n")
+    (d / "skid.csv").write_text("t,x,y,z\n0,0,0,0\n20,5,0,0\n")
+    (d / "binary.plan").write_bytes(bytes(range(128, 256)))
+    (d / "deep.plan").write_text("[" * 100000 + "]" * 100000)
+    (d / "home95.plan").write_text('{"fileType": "Plan", "mission": {"plannedHomePosition": [95, 8, 488], "items": '
+                                   '[{"type": "SimpleItem", "command": 22, "frame": 3, "params": [0, 0, 0, 0, null, null, 5]}]}}')
     (d / "bad.toml").write_text("[campaign]\nseed = \n")
     (d / "open.key").write_bytes(os.urandom(32))
     (d / "open.key").chmod(0o644)

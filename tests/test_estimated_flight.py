@@ -80,3 +80,22 @@ def test_an_airborne_simulator_is_said_to_be_not_at_rest_and_flightctl_stays_dis
     text = "".join(lines)
     assert "not at rest" in text and "--start ground" in text, text[-2000:]
     assert "-> ground" not in text and "armed on the ground" not in text, text[-2000:]  # never armed
+
+
+def test_a_waypoint_mission_away_from_home_is_flown_where_it_is_on_the_estimate(tmp_path):
+    """A CSV whose first point is 20 m north of the simulator's home: sim_bridge starts the vehicle
+    on the ground below it, and the estimator's origin is its first GPS fix there, not the home.
+    The mission's coordinates are about the home (as on --est truth and odometry): flightctl moves
+    it by the home's place in the estimator's frame before arming, so the vehicle climbs where it
+    stands and ends at x = 20 m (before 2026-12-24 it flew 20 m north first and ended at 40 m)."""
+    mission, truth = tmp_path / "off20.csv", tmp_path / "truth.csv"
+    mission.write_text("t,x,y,z\n0,20,0,3\n10,20,0,3\n")
+    r = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+                        "--mission", str(mission), "--then", "land", "--gcs", "0", "--quiet",
+                        "--", "--truth-log", str(truth)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    import csv
+    rows = list(csv.DictReader(truth.open()))
+    xs = [float(row["x"]) for row in rows]
+    print(f"\nmission 20 m from home: x from {min(xs):.3f} to {max(xs):.3f} m, ends at {xs[-1]:.3f} m")
+    assert max(abs(x - 20.0) for x in xs) < 0.1 and abs(xs[-1] - 20.0) < 0.05

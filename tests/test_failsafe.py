@@ -311,7 +311,7 @@ def test_flightctl_reports_a_crashed_bundled_simulator_and_exits_4(tmp_path):
         took = time.monotonic() - killed
         err = fc.stderr_text()
     assert status == 4, err  # the bundled sim_bridge failed, in its own words
-    assert "sim_bridge exited with status -9" in err and took < 1.0 + 2 * SLACK_S
+    assert "sim_bridge was killed by SIGKILL" in err and took < 1.0 + 2 * SLACK_S
     s = json.loads(summary.read_text())
     assert s["end"] == "vehicle_lost" and s["steps"] > 0
 
@@ -427,3 +427,27 @@ def test_ground_station_loss_lands(tmp_path):
     assert any(t.startswith("ground station lost") for t in texts)
     assert "mode mission -> land: ground station lost: landing" in texts and texts[-1] == "mode land -> disarmed: landed"
     assert s["end"] == "failsafe"
+
+
+def test_a_vehicle_flown_on_the_wrong_parameters_comes_down_and_disarms(tmp_path):
+    """The iris tuning (1.5 kg) on the paper's vehicle (0.58 kg on its own parameters): it tips at
+    the takeoff and the state is lost.  The failsafe's hover thrust is learned from the
+    accelerometer (VEH_MASS's would climb: the vehicle is lighter), and after a second loss the
+    state coming back is not handed to the controller again: the descent goes on to the ground,
+    where the land detector ends it.  Before 2026-12-24: 70 failsafe/land cycles, 628 m up, 8 km
+    away, down at up to 100 m/s, up again after a landing."""
+    summary, truth = tmp_path / "fc.json", tmp_path / "truth.csv"
+    r = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+                        "--mission", "hover", "--then", "land", "--params", str(ROOT / "params" / "iris.params"),
+                        "--gcs", "0", "--quiet", "--summary-json", str(summary), "--", "--truth-log", str(truth)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    s = json.loads(summary.read_text())
+    rows = list(csv.DictReader(truth.open()))
+    height = [-float(row["z"]) for row in rows]
+    away = max(math.hypot(float(row["x"]), float(row["y"])) for row in rows)
+    events = [e["text"] for e in s["events"]]
+    print(f"\nwrong parameters: up to {max(height):.2f} m, {away:.1f} m away, {len(events)} events, {s['mode_history'][-1]}")
+    assert r.returncode == 5 and s["end"] == "failsafe", r.stderr[-2000:]
+    assert s["mode_history"][-1][1] == "disarmed" and "landed in the failsafe" in s["mode_history"][-1][2]
+    assert any("lost twice in this flight" in e for e in events)
+    assert height[-1] < 0.1 and max(height) < 8.0 and away < 100.0  # measured 5.26 m and 68 m

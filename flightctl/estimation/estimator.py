@@ -746,8 +746,9 @@ class Estimator:
         """Newest IMU sample time minus the filter's time (0 before aligned)."""
         return (self._t_imu - self.ekf.time_us) if self.aligned else 0
 
-    def gps_check_failures(self) -> list:
-        return self._gps_checks.failing()
+    def gps_check_failures(self, enabled_only: bool = False) -> list:
+        """The GPS checks the last fix failed (``enabled_only``: those EKF2_GPS_CHECK enables)."""
+        return self._gps_checks.failing_enabled() if enabled_only else self._gps_checks.failing()
 
 
 __all__ = ["Estimator"]

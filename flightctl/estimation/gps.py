@@ -26,6 +26,9 @@ from flightctl.frames import Home, geodetic_to_ned
 
 DRIFT_FILTER_TAU_S = 10.0
 CHECK_NAMES = ("fix", "nsats", "pdop", "hacc", "vacc", "sacc", "hdrift", "vdrift", "hspeed", "vspeed")
+_CHECK_BITS = (("nsats", GPS_CHECK_NSATS), ("pdop", GPS_CHECK_PDOP), ("hacc", GPS_CHECK_HACC),
+               ("vacc", GPS_CHECK_VACC), ("sacc", GPS_CHECK_SACC), ("hdrift", GPS_CHECK_HDRIFT),
+               ("vdrift", GPS_CHECK_VDRIFT), ("hspeed", GPS_CHECK_HSPD), ("vspeed", GPS_CHECK_VSPD))
 
 
 class GpsChecks:
@@ -84,11 +87,7 @@ class GpsChecks:
         self._vd_diff = diff * k + self._vd_diff * (1.0 - k)
         fl["vspeed"] = abs(self._vd_diff) > cfg.req_vdrift
 
-        mask = cfg.gps_check
-        failed = fl["fix"] or any(fl[name] and mask & bit for name, bit in (
-            ("nsats", GPS_CHECK_NSATS), ("pdop", GPS_CHECK_PDOP), ("hacc", GPS_CHECK_HACC),
-            ("vacc", GPS_CHECK_VACC), ("sacc", GPS_CHECK_SACC), ("hdrift", GPS_CHECK_HDRIFT),
-            ("vdrift", GPS_CHECK_VDRIFT), ("hspeed", GPS_CHECK_HSPD), ("vspeed", GPS_CHECK_VSPD)))
+        failed = bool(self.failing_enabled())
         self.last_failed = failed
         if self.last_fail_us is None:  # PX4: assume failed the first time through
             self.last_fail_us = t
@@ -104,6 +103,12 @@ class GpsChecks:
     def failing(self) -> list:
         """Names of the checks that failed on the last fix (enabled or not)."""
         return [name for name, bad in self.failures.items() if bad]
+
+    def failing_enabled(self) -> list:
+        """Names of the checks that failed on the last fix and that EKF2_GPS_CHECK enables (the
+        fix type always)."""
+        fl, mask = self.failures, self.cfg.gps_check
+        return (["fix"] if fl["fix"] else []) + [name for name, bit in _CHECK_BITS if fl[name] and mask & bit]
 
 
 def make_origin(fix, down_m: float) -> Home:

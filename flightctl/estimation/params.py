@@ -25,10 +25,12 @@ from dataclasses import dataclass
 from typing import Mapping
 
 from flightctl.atmosphere import EARTH_FIELD_NED_GAUSS
+from flightctl.frames import EARTH_RADIUS_M, PX4_SITL_HOME
 from flightctl.params import Param, ParamSet
 from flightctl.params import int_param as _int
 from flightctl.params import real_param as _real
 
+DECLINATION_VALID_KM = 300.0  # how far from PX4 SITL's home EKF2_MAG_DECL's default is taken to hold
 PROJECT_DECLINATION_DEG = round(math.degrees(math.atan2(EARTH_FIELD_NED_GAUSS[1], EARTH_FIELD_NED_GAUSS[0])), 3)
 
 # GPS check bits (EKF2_GPS_CHECK), as PX4's gps_checks.cpp
@@ -232,3 +234,21 @@ class EstimatorConfig:
             rest_gyro=v["EST_REST_GYR"], rest_accel=v["EST_REST_ACC"], rest_vel=v["EST_REST_VEL"],
             source=int(v["EST_SOURCE"]),
         )
+
+
+def declination_warning(params: Mapping, origin) -> str:
+    """'' or what to say when the estimator's local ``origin`` (frames.Home, its first good fix)
+    is far from PX4 SITL's home while EKF2_MAG_DECL still has its default, the declination there:
+    every heading is then off by the difference (we have no World Magnetic Model to look it up)."""
+    if abs(float(params["EKF2_MAG_DECL"]) - PROJECT_DECLINATION_DEG) > 1e-6:
+        return ""
+    lat1, lat2 = math.radians(PX4_SITL_HOME.lat_deg), math.radians(origin.lat_deg)
+    dlat, dlon = lat2 - lat1, math.radians(origin.lon_deg - PX4_SITL_HOME.lon_deg)
+    a = math.sin(dlat / 2.0) ** 2 + math.cos(lat1) * math.cos(lat2) * math.sin(dlon / 2.0) ** 2
+    km = 2.0 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(a))) * 1e-3
+    if not km > DECLINATION_VALID_KM:
+        return ""
+    return (f"EKF2_MAG_DECL is {PROJECT_DECLINATION_DEG:g} deg, the declination at PX4 SITL's home (Zurich), but the"
+            f" vehicle is at {origin.lat_deg:.4f}, {origin.lon_deg:.4f}, {km:.0f} km away: set EKF2_MAG_DECL to the"
+            " declination of the magnetic field there (Gazebo's: the World Magnetic Model's; sim_bridge's: SIM_MAG_DEC),"
+            " or every heading is off by the difference (no World Magnetic Model lookup here)")

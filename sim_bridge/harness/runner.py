@@ -152,7 +152,8 @@ def run_flight(controller_params, sim_params, trajectory, control_rate_hz: float
     transport = InProcessVehicle(sim, divider, n_samples, progress=progress)
     score = _TruthScore(transport, controller_params, record)
     loop = FlightLoop(transport, controller_params, trajectory,
-                      LoopOptions(lockstep=True, rate_hz=rate, quiet=True, then=then),
+                      # the simulation's home: what a mission's coordinates are about, as with --with-sim
+                      LoopOptions(lockstep=True, rate_hz=rate, quiet=True, then=then, truth_origin=transport.home),
                       observers=[score, *observers],
                       controller_factory=lambda params: make_controller(controller, params, px4_gains))
     score.loop = loop  # its ``grounded``: a saturation on the ground does not count, as in flightctl's summary
