@@ -164,14 +164,17 @@ def test_a_mission_flies_up_from_home_where_the_estimators_origin_is_not_the_gro
     assert home_z == pytest.approx(0.140, abs=0.01)  # the ground, as the estimate has it at arming
     assert steps[-1] == pytest.approx(home_z, abs=0.01)  # the paper's 0 m end, up from home
     assert result.saturation_fraction < 0.002
-    assert result.rmse_position == pytest.approx(0.01924, rel=0.02)  # deterministic (seed 1)
+    assert result.rmse_position == pytest.approx(0.01918, rel=0.02)  # deterministic (seed 1)
     # and the estimate this flies on meets the estimator issue's bounds by far on these sensors
-    # (README "The estimator"; pinned as measured: 0.0197 m, 0.0172 m, 0.046 deg, 0.160 deg)
+    # (README "The estimator"; pinned as measured 2026-12-24 with the climb vertical, the mission
+    # placed about the home: 0.0191 m, 0.0155 m, 0.160 deg, 0.172 deg; the climb 1.41 m north as
+    # well gave 0.0197 m, 0.0172 m, 0.046 deg, 0.160 deg: its horizontal acceleration told the tilt
+    # from the accelerometer's bias estimate sooner)
     e = result.loop_summary["estimation_error"]
-    assert e["horizontal_p95_m"] == pytest.approx(0.0197, rel=0.05)
-    assert e["vertical_p95_m"] == pytest.approx(0.0172, rel=0.05)
-    assert e["tilt_p95_deg"] == pytest.approx(0.046, rel=0.05)
-    assert e["heading_p95_deg"] == pytest.approx(0.160, rel=0.05)
+    assert e["horizontal_p95_m"] == pytest.approx(0.0191, rel=0.05)
+    assert e["vertical_p95_m"] == pytest.approx(0.0155, rel=0.05)
+    assert e["tilt_p95_deg"] == pytest.approx(0.160, rel=0.05)
+    assert e["heading_p95_deg"] == pytest.approx(0.172, rel=0.05)
 
 
 def test_the_climb_to_a_high_first_point_gets_the_time_the_envelope_needs():
