@@ -147,6 +147,7 @@ class FlightLoop:
         self._warned_no_mag = False
         self._first_unaligned_us = None
         self._mission_placed = self._start_relative = False
+        self._mission_problem = ""
         self._origin_sent = None                    # the local origin last told the vehicle (GPS_GLOBAL_ORIGIN)
         self._landed_since: float | None = 0.0      # loop time since which the detector says landed
         self._ground_since = 0.0                    # loop time GROUND was entered
@@ -220,6 +221,7 @@ class FlightLoop:
                 facts.not_level_or_still = level_and_still(sample.measurement, self.params)
         if arming:
             facts.param_problems = parameter_problems(self.params, self.options.rate_hz)
+            facts.mission_problem = self._mission_problem
             facts.estimator_problem = self._estimator_problem()
         return facts
 
@@ -648,13 +650,27 @@ class FlightLoop:
         a bundled sim_bridge starts the vehicle below the mission's first point, not at home).
         Before arming, a mission not placed at the vehicle (hover, step) is moved horizontally by
         the home's place in the estimator's frame (heights: AboveHome at the takeoff)."""
-        home = self.options.truth_origin
+        old = self.mission
+        inner = old.mission if self._mission_truncated else old
+        # a bundled simulator's home; else a .plan's own (its plannedHomePosition): against a
+        # simulator flightctl did not start, a CSV is about the first fix, where the vehicle stands
+        home = self.options.truth_origin or getattr(inner, "geodetic_home", None)
         if home is None or self._mission_placed or self.modes.armed or self._flown or self._start_relative:
             return
         self._mission_placed = True
         north, west, _ = frames.vec_ned_to_nwu(frames.geodetic_to_ned(home.lat_deg, home.lon_deg, home.alt_m, origin))
-        old = self.mission
-        inner = old.mission if self._mission_truncated else old
+        first = inner.sample(0.0).position
+        here = self.last_sample.measurement.position if self.last_sample is not None else (0.0, 0.0, 0.0)
+        far = math.hypot(first[0] + north - here[0], first[1] + west - here[1])
+        limit = float(self.params["MIS_DIST_1WP"])
+        if limit > 0.0 and far > limit:
+            self._mission_problem = (f"its first point is {far:.0f} m from the vehicle, beyond MIS_DIST_1WP {limit:g} m"
+                                     f" (its coordinates are about {home.lat_deg:.6f}, {home.lon_deg:.6f})")
+            if self.options.auto_arm:  # nothing to wait for: it will not come nearer
+                self._finish("arming_refused", f"mission refused: {self._mission_problem}")
+            else:
+                self._event(f"mission refused: {self._mission_problem}", mavlink.MAV_SEVERITY_CRITICAL)
+            return
         moved = Translated(inner, (north, west, 0.0))
         self.mission = Truncated(moved, old.duration) if self._mission_truncated else moved
         if self.trajectory is old:

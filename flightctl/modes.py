@@ -117,6 +117,7 @@ class Facts:
     param_problems: list = field(default_factory=list)
     fresh_limit_s: float = 1.0       # FS_STATE_T
     estimator_problem: str = ""      # why the state estimate is not fit to fly on ("" if it is)
+    mission_problem: str = ""        # why the mission cannot be flown from here ("" if it can)
 
 
 def tilt_rad(quaternion) -> float:
@@ -198,6 +199,8 @@ def arming_refusal(facts: Facts) -> str:
         return "refusing to arm: not landed (the land detector says the vehicle moves or flies)"
     if facts.param_problems:
         return "parameters: " + "; ".join(facts.param_problems)
+    if facts.mission_problem:
+        return f"mission: {facts.mission_problem}"
     if facts.estimator_problem:
         return f"estimator: {facts.estimator_problem}"
     return facts.not_level_or_still

@@ -156,6 +156,9 @@ DECLARATIONS: tuple[Param, ...] = tuple([
     _real("MPC_LAND_SPEED", 0.7, 0.3, 3.0, "m/s", "Descent rate of a landing (commanded, at a mission's end, after a failsafe)"),
     _real("MPC_JERK_AUTO", 4.0, 0.1, 100.0, "m/s^3", "Largest jerk of a mission's legs"),
     _real("MPC_YAWRAUTO_MAX", 45.0, 5.0, 360.0, "deg/s", "Largest yaw rate a mission may ask for"),
+    _real("MIS_DIST_1WP", 900.0, 0.0, 100000.0, "m", "Farthest a mission's first point may be from the vehicle at arming",
+          "PX4's name and default (0: no check).  Read where the mission is placed about a known home"
+          " (README 'Where a mission is'): a .plan whose plannedHomePosition is far from the vehicle."),
     # --- LOOP: rates ------------------------------------------------------------------------
     _real("LOOP_RATE_HZ", 1000.0, 170.0, 4000.0, "Hz", "Control rate (k1 dt <= 1.2 needs >= 170 Hz)",
           "The rate the controller is stepped at.  flightctl sets it to the rate it flies (--rate, or"

@@ -19,6 +19,7 @@ from os import PathLike
 from typing import Sequence
 
 from flightctl.constants import GRAVITY_MPS2, POSITION_LIMIT_M
+from flightctl.frames import Home
 from flightctl.control.types import Reference, Vec3
 from flightctl.control.types import at_rest as _at_rest
 
@@ -463,7 +464,9 @@ def load_qgc_plan(path: str | PathLike, cruise_speed: float = 1.0,
             go_to((north, west, alt))
     if len(points) < 2:
         raise ValueError(f"{name}: the mission goes nowhere from home")
-    return refuse_ground_legs(Waypoints(times, points, labels=labels))
+    path = refuse_ground_legs(Waypoints(times, points, labels=labels))
+    path.geodetic_home = Home(home_lat, home_lon, home_alt)  # where its metres are about (flightctl.loop places it)
+    return path
 
 
 TRAJECTORIES = ("paper", "hover", "step")  # plus any path ending in .csv or .plan

@@ -99,3 +99,34 @@ def test_a_waypoint_mission_away_from_home_is_flown_where_it_is_on_the_estimate(
     xs = [float(row["x"]) for row in rows]
     print(f"\nmission 20 m from home: x from {min(xs):.3f} to {max(xs):.3f} m, ends at {xs[-1]:.3f} m")
     assert max(abs(x - 20.0) for x in xs) < 0.1 and abs(xs[-1] - 20.0) < 0.05
+
+
+def test_a_plan_far_from_the_vehicle_is_refused_against_a_simulator_we_did_not_start(tmp_path):
+    """Against a simulator flightctl did not start, a .plan is placed by its plannedHomePosition
+    (a CSV by the first fix): one made for a home 4,000 km away has its first point beyond
+    MIS_DIST_1WP (PX4's 900 m), so it is refused at once, before arming (exit 5), not flown there
+    (before 2026-12-24 it was flown about wherever the vehicle stood)."""
+    import json as _json
+    import signal
+    import time
+    plan = tmp_path / "far.plan"
+    items = [{"type": "SimpleItem", "command": 22, "frame": 3, "params": [0, 0, 0, 0, None, None, 3]},
+             {"type": "SimpleItem", "command": 16, "frame": 3, "params": [0, 0, 0, 0, 10.00005, 10.0, 3]}]
+    plan.write_text(_json.dumps({"fileType": "Plan", "mission": {"plannedHomePosition": [10.0, 10.0, 0.0], "items": items}}))
+    port = free_port()
+    sim = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "--udp", str(port), "--lockstep", "--quiet",
+                            "--vehicle", "iris", "--sensors", "raw", "--duration", "0"], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(0.5)
+    try:
+        summary = tmp_path / "fc.json"
+        r = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(port), "--lockstep", "--gcs", "0",
+                            "--quiet", "--params", str(ROOT / "params" / "iris.params"), "--mission", str(plan),
+                            "--summary-json", str(summary)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        sim.send_signal(signal.SIGTERM)
+        sim.wait(10)
+    s = json.loads(summary.read_text())
+    assert r.returncode == 5 and s["end"] == "arming_refused", r.stderr[-2000:]
+    assert "beyond MIS_DIST_1WP 900 m" in s["end_message"] and "10.000000, 10.000000" in s["end_message"]
+    assert [new for _, new, _ in s["mode_history"]] == []  # never armed
