@@ -311,6 +311,9 @@ class ModeMachine:
         if mode is _GROUND and self.takeoff_pending:
             if idle_for_s >= float(params["COM_SPOOLUP_TIME"]):
                 self._go(_TAKEOFF, "taking off")
+        elif mode is _TAKEOFF and trajectory_done and truncated:
+            self.mission_completed = True  # as far as the --duration limit lets it
+            self._go(_LAND, "mission complete (duration limit, in the takeoff): landing")
         elif mode is _TAKEOFF and takeoff_done:
             self._go(_MISSION, "takeoff complete")
         elif mode is _MISSION and trajectory_done:

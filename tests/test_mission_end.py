@@ -254,3 +254,20 @@ def test_a_csv_that_lands_on_raw_sensors_completes_its_landing_not_a_saturation_
     # touchdown are none of its saturation (before: 13.8 % of all its commanded steps)
     sim_saturation = float(proc.stdout.split("saturation fraction", 1)[1].split()[0])
     assert sim_saturation < 1e-3
+
+
+@pytest.mark.e2e
+def test_a_duration_limit_inside_the_takeoff_lands_there(tmp_path):
+    """--duration 3 from a ground start (the climb to the paper's first point takes 8 s): the limit
+    counts the takeoff too, so the climb turns into a landing at 3 s (before 2026-12-24 the vehicle
+    climbed the whole 8 s to 7.9 m first)."""
+    out, truth = tmp_path / "fc.json", tmp_path / "truth.csv"
+    proc = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
+                           "--quiet", "--gcs", "0", "--duration", "3", "--summary-json", str(out),
+                           "--", "--truth-log", str(truth)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(out.read_text())
+    assert [m[1] for m in s["mode_history"]] == ["ground", "takeoff", "land", "disarmed"] and s["end"] == "completed"
+    import csv as _csv
+    peak = max(-float(row["z"]) for row in _csv.DictReader(truth.open()))
+    assert peak < 2.5, peak  # measured 2.08 m: 3 s into the 8 s climb, then the landing's ramp
