@@ -508,7 +508,8 @@ class FlightLoop:
             self._event(f"state back after {clock_now - self._lost_since:.3f} s")
             if self.modes.on_state_back(self._facts(sample)) and not self._said_final_failsafe:
                 self._said_final_failsafe = True
-                self._event("the state was lost twice in this flight: the failsafe's descent goes on to the ground",
+                self._event("the state was lost again in the landing after a loss: the failsafe's descent goes on to"
+                            " the ground",
                             mavlink.MAV_SEVERITY_CRITICAL)
         if self.modes.in_failsafe:  # the state is back, the failsafe goes on (a second loss)
             self._failsafe_step(sample, t)

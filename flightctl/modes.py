@@ -77,7 +77,6 @@ class Mode(Enum):
 
 
 ARMED = frozenset({Mode.GROUND, Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND, Mode.FAILSAFE})
-FINAL_STATE_LOSSES = 2  # the state lost this often in one flight: the failsafe descends to the ground
 FLYING = frozenset({Mode.TAKEOFF, Mode.MISSION, Mode.HOLD, Mode.LAND})  # closed loop on the controller
 SCORED = frozenset({Mode.TAKEOFF, Mode.MISSION})  # the planned flight, which the summary's RMSE scores
 PX4_SUB_MODE = {Mode.DISARMED: PX4_AUTO_LOITER, Mode.GROUND: PX4_AUTO_LOITER, Mode.TAKEOFF: PX4_AUTO_TAKEOFF,
@@ -220,7 +219,8 @@ class ModeMachine:
         self.history: list[tuple[Mode, Mode, str]] = []
         self.mission_completed = False
         self.takeoff_pending = False     # a takeoff asked for in GROUND, waiting for the spool-up
-        self.state_losses = 0            # state-loss failsafes in this flight (FS_STATE_T)
+        self.final_failsafe = False      # the state lost again in the landing after a loss: no more closed loop
+        self._landing_after_loss = False
 
     @property
     def mode(self) -> Mode:
@@ -243,6 +243,8 @@ class ModeMachine:
             return
         self.mode = new
         self.takeoff_pending = False
+        if new is not Mode.LAND and new is not Mode.FAILSAFE:
+            self._landing_after_loss = False  # a landing after a loss is over (or left on command)
         self.history.append((old, new, reason))
         self._on_change(old, new, reason)
 
@@ -338,23 +340,25 @@ class ModeMachine:
         if facts.landed or self.mode is Mode.GROUND:
             self._go(Mode.DISARMED, "state lost on the ground: disarmed")
         else:
-            self.state_losses += 1
+            if self.mode is Mode.LAND and self._landing_after_loss:
+                self.final_failsafe = True
             if action == STATE_ACT_DESCEND:
                 self._go(Mode.FAILSAFE, "state lost: open-loop descent (FS_STATE_ACT 1)")
             else:
                 self._go(Mode.FAILSAFE, "state lost: hover thrust, then descend")
 
     def on_state_back(self, facts: Facts) -> bool:
-        """The state is back after a loss: landed, disarmed; in the air, a landing on it, but after a
-        second loss in one flight the failsafe's descent goes on to the ground (a controller that
-        lost the state twice cannot be trusted with it: a vehicle flown on the wrong parameters,
-        say); True when it does."""
+        """The state is back after a loss: landed, disarmed; in the air, a landing on it, but when
+        the state was lost again in that landing the failsafe's descent goes on to the ground (a
+        controller that loses the state it was just given back cannot be trusted with it: a
+        vehicle flown on the wrong parameters, say); True when it does."""
         if self.mode is Mode.FAILSAFE:
             if facts.landed:
                 self._go(Mode.DISARMED, "state back, landed: disarmed")
-            elif self.state_losses >= FINAL_STATE_LOSSES:
+            elif self.final_failsafe:
                 return True
             else:
+                self._landing_after_loss = True
                 self._go(Mode.LAND, "state back after a loss: landing")
         return False
 

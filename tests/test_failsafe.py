@@ -432,8 +432,8 @@ def test_ground_station_loss_lands(tmp_path):
 def test_a_vehicle_flown_on_the_wrong_parameters_comes_down_and_disarms(tmp_path):
     """The iris tuning (1.5 kg) on the paper's vehicle (0.58 kg on its own parameters): it tips at
     the takeoff and the state is lost.  The failsafe's hover thrust is learned from the
-    accelerometer (VEH_MASS's would climb: the vehicle is lighter), and after a second loss the
-    state coming back is not handed to the controller again: the descent goes on to the ground,
+    accelerometer (VEH_MASS's would climb: the vehicle is lighter), and once the state was lost
+    again in the landing after the first loss it is not handed to the controller again: the descent goes on to the ground,
     where the land detector ends it.  Before 2026-12-24: 70 failsafe/land cycles, 628 m up, 8 km
     away, down at up to 100 m/s, up again after a landing."""
     summary, truth = tmp_path / "fc.json", tmp_path / "truth.csv"
@@ -449,5 +449,5 @@ def test_a_vehicle_flown_on_the_wrong_parameters_comes_down_and_disarms(tmp_path
     print(f"\nwrong parameters: up to {max(height):.2f} m, {away:.1f} m away, {len(events)} events, {s['mode_history'][-1]}")
     assert r.returncode == 5 and s["end"] == "failsafe", r.stderr[-2000:]
     assert s["mode_history"][-1][1] == "disarmed" and "landed in the failsafe" in s["mode_history"][-1][2]
-    assert any("lost twice in this flight" in e for e in events)
+    assert any("lost again in the landing after a loss" in e for e in events)
     assert height[-1] < 0.1 and max(height) < 8.0 and away < 100.0  # measured 5.26 m and 68 m
