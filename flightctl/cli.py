@@ -401,7 +401,8 @@ def fly(args) -> int:
         return 2
     print_summary(summary)
     if args.summary_json:
-        cli_args.write_text_atomically(args.summary_json, json.dumps(summary, indent=2))
+        cli_args.write_text_atomically(args.summary_json, json.dumps(cli_args.json_safe(summary), indent=2,
+                                                                     allow_nan=False))
     status = exit_status(summary, signals[0] if signals else None)
     if sim_failed and summary["end"] not in ("completed", "landed", "disarmed", "out_of_limits"):
         print(f"flightctl: {sim_failed}; exit status 4", file=sys.stderr)

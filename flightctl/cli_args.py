@@ -181,6 +181,18 @@ def check_paths(ap, inputs=(), output_files=(), output_dirs=()) -> None:
         ap.error(str(exc))
 
 
+def json_safe(value):
+    """``value`` with every non-finite float made None: JSON has no NaN or infinity (a strict
+    parser refuses Python's), and a figure that is not a number is no figure."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def write_text_atomically(path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file: never a half-written file.  Missing
     directories are made (check_paths allowed them: ``make_parents``)."""

@@ -39,6 +39,8 @@ MAV_INT_CODES = frozenset(range(1, 9))  # MAV_PARAM_TYPE UINT8 .. INT64
 NUMBER_RE = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)", re.I)
 FORMATS = ("qgc", "mavproxy", "mp")
 
+MAX_PARAM_FILE_BYTES = 1_000_000  # a parameter file of every parameter is about 20 kB
+
 
 class ParamError(ValueError):
     """A rejected parameter write; ``errors`` lists every reason (one per value)."""
@@ -332,7 +334,9 @@ class ParamSet:
         component is refused (a sim_bridge file, component 200, given to flightctl, 1)."""
         values, lines, errors = {}, {}, []
         with open(path, "rb") as f:
-            data = f.read()
+            data = f.read(MAX_PARAM_FILE_BYTES + 1)  # bounded: /dev/zero, or a disk image given by mistake
+        if len(data) > MAX_PARAM_FILE_BYTES:
+            raise ParamFileError(path, [(1, f"larger than {MAX_PARAM_FILE_BYTES // 1_000_000} MB: not a parameter file")])
         try:
             text = data.decode("utf-8-sig")
         except UnicodeDecodeError as e:

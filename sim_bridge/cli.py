@@ -194,6 +194,10 @@ def format_summary(s: dict) -> str:
     return "\n".join([f"{PROG} summary"] + [f"  {name:<{width}}  {value}" for name, value in rows])
 
 
+MIN_RATE_HZ = 1.0          # the slowest sample rate (a sample is 1 / rate of physics steps)
+MAX_DURATION_S = 1.0e7     # about 116 days of simulated time
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "params":  # the simulator's own parameters, at a desk
@@ -215,6 +219,12 @@ def main(argv=None) -> int:
     timeout = args.timeout if args.timeout is not None else timeout
     if not (duration > 0 and timeout > 0 and rate > 0 and math.isfinite(timeout) and math.isfinite(rate)):
         say("error: --duration, --timeout and --rate must be positive")
+        return 2
+    if rate < MIN_RATE_HZ:
+        say(f"error: --rate {rate:g}: below {MIN_RATE_HZ:g} Hz (a sample would take that many seconds of physics)")
+        return 2
+    if math.isfinite(duration) and duration > MAX_DURATION_S:
+        say(f"error: --duration {duration:g}: longer than {MAX_DURATION_S:g} s (0: until the autopilot stops)")
         return 2
     if not 0 <= args.instance <= 255 - SYSTEM_ID:
         say("error: --instance must be 0..254")
@@ -278,7 +288,7 @@ def main(argv=None) -> int:
             signal.signal(sig, lambda signum, frame: endpoint.request_stop("interrupted"))
         host, port = link.local_address
         info(f"{'TCP' if args.tcp is not None else 'UDP'} {host}:{port}, vehicle {args.vehicle}, start {start}, "
-             f"wind {sim.wind_name}, sensors {'raw' if int(params['SIM_RAW_EN']) else 'estimator output'}, "
+             f"wind {sim.wind_name}, sensors {(args.sensors or 'raw') if int(params['SIM_RAW_EN']) else 'estimator output'}, "
              f"home {home.lat_deg:.6f},{home.lon_deg:.6f},{home.alt_m:g}; waiting for an autopilot (any system id)")
         if gcs is not None:
             info(f"parameter port UDP {args.bind}:{gcs.link.local_address[1]}")
@@ -293,7 +303,8 @@ def main(argv=None) -> int:
         write_truth_csv(args.truth_log, endpoint.truth_rows)
     print(format_summary(summary), flush=True)
     if args.summary_json:
-        cli_args.write_text_atomically(args.summary_json, json.dumps(summary, indent=2))
+        cli_args.write_text_atomically(args.summary_json, json.dumps(cli_args.json_safe(summary), indent=2,
+                                                                     allow_nan=False))
     return 0 if end in ("completed", "interrupted") else 1
 
 

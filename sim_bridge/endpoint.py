@@ -69,6 +69,7 @@ POLL_S = 0.05                # longest select() wait: stop requests and timeouts
 FIRST_ANSWER_WAIT_S = 0.25
 MAX_SILENT_PEER_S = 2.0      # ... counted from the peer's first message, or this long after a silent TCP accept
 SLIP_LIMIT_S = 0.05          # real time: further behind the schedule than this, re-base it
+CLOCK_BACK_US = 1_000_000    # real time: a command this much older than the newest: the autopilot restarted
 HEARTBEAT_PERIOD_US = 1_000_000
 PROGRESS_PERIOD_US = 5_000_000
 
@@ -127,6 +128,8 @@ class VehicleEndpoint:
         self._k0 = 0                      # the sample the first command found (end of the freewheeling)
         # commands
         self.received = self.stale = self.duplicate = self.future = self.invalid = 0
+        self.dropped_nonfinite = self.clock_backs = 0  # armed commands with a NaN rotor; autopilot clock restarts
+        self.bad_targets = self.bad_origins = 0       # non-finite targets, GPS_GLOBAL_ORIGIN that is no place
         self._pending = None              # lockstep: decoded command for sample k
         self._pending_us = -1
         self._latest = None               # newest decoded command (real time applies it)
@@ -304,9 +307,13 @@ class VehicleEndpoint:
             if now - wait_since >= self.config.lockstep_wait_s:  # bounded wait: step on, counted
                 self.lockstep_timeouts += 1
                 if self.lockstep_timeouts <= 5 or self.lockstep_timeouts % 100 == 0:
+                    latest = self._latest_us
+                    why = (f"; the newest command was for time_usec {latest} (a command is taken at or after its sample's"
+                           " time_usec)") if self._commanded and latest < self.sample_us(self.k) - self._period_us else ""
+                    with_what = "motors at zero (SIM_CMD_LOSS_T ran out first)" if self._motors_cut else "the last command"
                     self._log(f"no command for sample {self.k} (time_usec {self.sample_us(self.k)}) within "
-                              f"{self.config.lockstep_wait_s:g} s: stepping on with the last command "
-                              f"({self.lockstep_timeouts} so far)")
+                              f"{self.config.lockstep_wait_s:g} s: stepping on with {with_what} "
+                              f"({self.lockstep_timeouts} so far){why}")
                 self._advance(self._latest if self._latest is not None else _ZERO_COMMAND)
                 if self._done():
                     return "completed"
@@ -434,8 +441,13 @@ class VehicleEndpoint:
                     if not msg.type_mask & _POSITION_IGNORED:
                         self._score_target(msg.time_boot_ms, vec_ned_to_nwu((msg.x, msg.y, msg.z)))
             elif msg_id == _ID_ORIGIN:  # the frame of the targets: the autopilot's EKF origin
-                self.origin_nwu = vec_ned_to_nwu(global_int_to_ned(msg.latitude, msg.longitude, msg.altitude,
-                                                                   self.config.home))
+                if abs(msg.latitude) <= 900_000_000 and abs(msg.longitude) <= 1_800_000_000:
+                    self.origin_nwu = vec_ned_to_nwu(global_int_to_ned(msg.latitude, msg.longitude, msg.altitude,
+                                                                       self.config.home))
+                else:
+                    self.bad_origins += 1
+                    if self.bad_origins == 1:
+                        self._log(f"GPS_GLOBAL_ORIGIN {msg.latitude}, {msg.longitude} (degE7) is no place: ignored")
             elif msg_id == _ID_COMMAND_LONG:
                 self._on_command_long(msg)
 
@@ -445,12 +457,19 @@ class VehicleEndpoint:
         if msg.target_system not in (0, self.link.source_system):
             return
         result = mavlink.MAV_RESULT_UNSUPPORTED
-        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and int(msg.param1) == _ID_HSQ:
-            self.message_intervals += 1
-            self._hsq_interval_us = msg.param2
-            if self.composer is not None:
-                self.composer.set_interval(msg.param2)
-            result = mavlink.MAV_RESULT_ACCEPTED
+        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            message_id, interval = msg.param1, msg.param2
+            if not (math.isfinite(message_id) and math.isfinite(interval)):
+                result = mavlink.MAV_RESULT_DENIED  # a NaN or an inf names no message and no interval
+            elif int(message_id) == _ID_HSQ:
+                if interval < 0.0 and interval != -1.0:  # MAVLink: -1 off, 0 the default, else us
+                    result = mavlink.MAV_RESULT_DENIED
+                else:
+                    self.message_intervals += 1
+                    self._hsq_interval_us = interval
+                    if self.composer is not None:
+                        self.composer.set_interval(interval)
+                    result = mavlink.MAV_RESULT_ACCEPTED
         self.link.send(self.link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
                                                         msg.get_srcComponent()))
 
@@ -478,10 +497,16 @@ class VehicleEndpoint:
                 self._latest, self._latest_us = self._decode(msg), t_us
             return
         if t_us < self._latest_us:  # real time: out of order, older than what we apply
-            self.stale += 1
-            return
+            if self._latest_us - t_us <= CLOCK_BACK_US:
+                self.stale += 1
+                return
+            self.clock_backs += 1  # far older: the autopilot's clock went back (it restarted): follow it
+            if self.clock_backs == 1:
+                self._log(f"the autopilot's clock went back from time_usec {self._latest_us} to {t_us}: following it")
         self.duplicate += t_us == self._latest_us
-        self._latest_us = t_us
+        # the newest stamp, but never beyond the sample now simulated: one command stamped in the
+        # future must not make every later, rightly stamped one stale
+        self._latest_us = min(t_us, self.sample_us(self.k))
         self._latest = self._decode(msg)
         self._fresh = True
 
@@ -495,7 +520,13 @@ class VehicleEndpoint:
         self._last_command_wall = now
         commands, invalid, saturated = decode_controls(msg)
         self.invalid += invalid
-        return commands, invalid, saturated, is_armed(msg)
+        armed = is_armed(msg)
+        if armed and not all(math.isfinite(u) for u in msg.controls[:4]):
+            # a rotor command that is not a number: the command is dropped, the last valid one
+            # applies (counted invalid), not three rotors and one at zero
+            self.dropped_nonfinite += 1
+            return self._latest if self._latest is not None else _ZERO_COMMAND
+        return commands, invalid, saturated, armed
 
     # ---- stepping and output -----------------------------------------------------------------
     def _score_target(self, t_ms: int, target_nwu) -> None:
@@ -512,6 +543,9 @@ class VehicleEndpoint:
         if o is not None:
             target_nwu = (target_nwu[0] + o[0], target_nwu[1] + o[1], target_nwu[2] + o[2])
         error = math.dist(position, target_nwu)
+        if not math.isfinite(error):  # a NaN or an inf target scores nothing (counted)
+            self.bad_targets += 1
+            return
         self._sum_sq_position += error * error
         self._scored += 1
 
@@ -586,7 +620,9 @@ class VehicleEndpoint:
             "schedule_slips": None if self.config.lockstep else self.schedule_slips,
             "lockstep_timeouts": self.lockstep_timeouts if self.config.lockstep else None,
             "commands": {"received": self.received, "stale": self.stale, "duplicate": self.duplicate,
-                         "future": self.future, "invalid": self.invalid},
+                         "future": self.future, "invalid": self.invalid, "not_finite_dropped": self.dropped_nonfinite,
+                         "clock_back": self.clock_backs},
+            "bad_targets": self.bad_targets, "bad_origins": self.bad_origins,
             "autopilot": self.autopilot,
             "message_interval_requests": self.message_intervals,
             "targets_received": self.targets,

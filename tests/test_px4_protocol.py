@@ -105,3 +105,82 @@ def test_a_command_older_than_the_current_sample_is_stale_in_lockstep(tmp_path):
             link.close()
         s = sim.summary()
     assert s["commands"]["stale"] == 1 and s["commands"]["future"] == 1 and s["commanded_steps"] >= 1
+
+
+def _fly_answering(link, samples: int, odd) -> list:
+    """Answer each HIL_SENSOR with armed hover-ish commands for ``samples`` samples; ``odd(k, t)``
+    may send something else at sample k instead (returns True when it answered itself)."""
+    msgs: list = []
+    k = 0
+    end = time.monotonic() + 20.0
+    while k < samples and time.monotonic() < end:
+        for m, _ in link.poll(0.01):
+            msgs.append(m)
+            if m.get_type() != "HIL_SENSOR":
+                continue
+            k += 1
+            if not odd(k, m.time_usec):
+                link.send(link.mav.hil_actuator_controls_encode(m.time_usec, [0.6] * 4 + [0.0] * 12, 129, 1))
+    return msgs
+
+
+def test_odd_autopilot_messages_are_refused_or_dropped_never_a_crash(tmp_path):
+    """What an autopilot that is not ours may send (issue audits, 2026-12-24): SET_MESSAGE_INTERVAL
+    with a NaN message id (it crashed sim_bridge) or an interval of -5 (it silenced the truth):
+    DENIED; an armed command with a NaN rotor: dropped, the last valid one applies (it was applied
+    with that rotor at zero); a NaN target: not scored (the RMSE became NaN, the summary invalid
+    JSON); a GPS_GLOBAL_ORIGIN at latitude 214 deg: ignored."""
+    import json
+    port = free_port(socket.SOCK_STREAM)
+    nan = float("nan")
+
+    def odd(k, t):
+        if k == 20:
+            link.send(link.mav.command_long_encode(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, nan, 5000, 0, 0, 0, 0, 0))
+        elif k == 30:
+            link.send(link.mav.command_long_encode(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 115, -5, 0, 0, 0, 0, 0))
+        elif 40 <= k < 45:
+            link.send(link.mav.hil_actuator_controls_encode(t, [nan] + [0.6] * 3 + [0.0] * 12, 129, 1))
+            return True
+        elif k == 50:
+            link.send(link.mav.position_target_local_ned_encode(t // 1000, mavlink.MAV_FRAME_LOCAL_NED, 3072,
+                                                                nan, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        elif k == 60:
+            link.send(link.mav.gps_global_origin_encode(2**31 - 1, 2**31 - 1, 0))
+        return False
+    with sim_bridge(tmp_path, "--tcp", str(port), "--vehicle", "iris", "--lockstep", "--quiet", "--timeout", "3") as sim:
+        link = fake_px4(port, sysid=1)
+        msgs = _fly_answering(link, 100, odd)
+        sim.proc.send_signal(2)
+        assert sim.wait() == 0
+        with contextlib.suppress(LinkClosedError):
+            link.close()
+        s = sim.summary()
+    acks = [(m.command, m.result) for m in msgs if m.get_type() == "COMMAND_ACK"]
+    denied = [r for c, r in acks if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and r == mavlink.MAV_RESULT_DENIED]
+    assert len(denied) == 2, acks
+    assert s["commands"]["not_finite_dropped"] == 5 and s["bad_targets"] == 1 and s["bad_origins"] == 1, s
+    json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the summary JSON"))
+
+
+def test_one_command_stamped_in_the_future_does_not_lock_out_the_rest_in_real_time(tmp_path):
+    """Real time: one HIL_ACTUATOR_CONTROLS stamped 10^6 s ahead, then rightly stamped ones: every
+    later command still applies (before 2026-12-24 all were 'stale' from then on, the motors were
+    cut and the vehicle fell)."""
+    port = free_port(socket.SOCK_STREAM)
+
+    def odd(k, t):
+        if k == 20:
+            link.send(link.mav.hil_actuator_controls_encode(t + 10**12, [0.6] * 4 + [0.0] * 12, 129, 0))
+            return True
+        link.send(link.mav.hil_actuator_controls_encode(t, [0.6] * 4 + [0.0] * 12, 129, 0))
+        return True
+    with sim_bridge(tmp_path, "--tcp", str(port), "--vehicle", "iris", "--quiet", "--timeout", "3") as sim:
+        link = fake_px4(port, sysid=1)
+        _fly_answering(link, 250, odd)
+        sim.proc.send_signal(2)
+        assert sim.wait() == 0
+        with contextlib.suppress(LinkClosedError):
+            link.close()
+        s = sim.summary()
+    assert s["commands"]["stale"] <= 2 and s["command_loss"]["events"] == [], s

@@ -291,7 +291,8 @@ def test_lockstep_one_sample_per_command_and_truth_scoring(tmp_path):
     assert len(gps) == 5 and [b - a for a, b in zip(gps, gps[1:])] == [100_000] * 4
     assert abs(gps[0] - PERIOD_US - (time.time() * 1e6 - s["wall_s"] * 1e6)) < 5e6
     assert s["steps"] == n + 1 and s["commanded_steps"] == n and s["physics_steps"] == 4 * (n + 1)
-    assert s["commands"] == {"received": n, "stale": 0, "duplicate": 0, "future": 0, "invalid": 0}
+    assert s["commands"] == {"received": n, "stale": 0, "duplicate": 0, "future": 0, "invalid": 0, "not_finite_dropped": 0,
+                             "clock_back": 0}
     assert s["scored_steps"] == n and s["rmse_position"] < 1e-5
     assert s["missed_deadlines"] is None and s["end"] == "completed"
     for key in ("rmse_position", "steps", "duration_s", "touchdown", "saturation_fraction",
@@ -416,8 +417,10 @@ def test_invalid_controls_are_clipped_and_counted(tmp_path):
         assert sim.wait() == 0
         s = sim.summary()
         ctl.link.close()
-    assert s["commands"]["invalid"] == 3 and s["commanded_steps"] == 50
-    assert s["saturation_fraction"] == pytest.approx(3 / 50)
+    # the NaN one is dropped (the last valid command applies: none yet, so motors off, disarmed:
+    # no saturation), the other two clipped (saturated)
+    assert s["commands"]["invalid"] == 3 and s["commands"]["not_finite_dropped"] == 1 and s["commanded_steps"] == 50
+    assert s["saturation_fraction"] == pytest.approx(2 / 50)
     assert all(math.isfinite(c) for m in ctl.of_type("ODOMETRY") for c in (m.x, m.y, m.z))
 
 
