@@ -229,6 +229,14 @@ def main(argv=None) -> int:
     if not 0 <= args.instance <= 255 - SYSTEM_ID:
         say("error: --instance must be 0..254")
         return 2
+    if args.instance and not (args.tcp is not None and args.tcp < 0):
+        say(f"error: --instance {args.instance} names the TCP port 4560 + N: give it with --tcp and no port"
+            " (it has no meaning with --udp or --tcp PORT)")
+        return 2
+    if start == "air" and args.vehicle == "iris" and not args.start_mission:
+        say("error: --start air --vehicle iris: the iris starts at its home, on the ground; give --start-mission"
+            " for a point in the air to start at")
+        return 2
     try:
         if args.summary_json:
             cli_args.check_output_file("--summary-json", args.summary_json)
