@@ -10,13 +10,13 @@ disturbance-observer controller, lands, disarms and prints a summary.
 
 A mission that ends on the ground lands and disarms (the land detector says when); one that ends
 in the air holds at its last point (--then hold, PX4's way) or lands (--then land); a --duration
-limit ends with a landing.  SIGINT/SIGTERM in the air lands first (FS_TERM_ACT).
+limit ends with a landing.  SIGINT/SIGTERM/SIGHUP in the air lands first (FS_TERM_ACT).
 
 exit status: 0 mission completed (flown within the FLT_ limits, landed, disarmed), landed or
 disarmed on command; 2 bad option, parameter file or mission; 3 vehicle lost (no state for
 FS_LOST_T, the simulator exited, the link closed); 4 the bundled sim_bridge failed; 5 the flight
 was ended by a failsafe, or never armed (arming refused for 60 s); 6 the mission was flown beyond the FLT_ limits (error, saturation);
-128+N stopped by signal N (130 SIGINT, 143 SIGTERM) after FS_TERM_ACT's action.
+128+N stopped by signal N (130 SIGINT, 143 SIGTERM, 129 SIGHUP) after FS_TERM_ACT's action.
 """
 from __future__ import annotations
 
@@ -116,10 +116,15 @@ class BundledSim:
         self._relay.start()
 
     def _relay_stderr(self) -> None:
+        relay = True
         for line in self.proc.stderr:
             self.last_lines.append(line.rstrip())
-            sys.stderr.write(line)
-            sys.stderr.flush()
+            if relay:
+                try:
+                    sys.stderr.write(line)
+                    sys.stderr.flush()
+                except (OSError, ValueError):  # our terminal closed (SIGHUP): keep reading, say nothing
+                    relay = False
 
     def failure(self) -> str | None:
         """None while it runs; else what it said when it exited."""
@@ -374,7 +379,7 @@ def fly(args) -> int:
         def on_signal(signum, frame):  # only a flag: the loop acts on it at its next iteration
             signals.append(signum)
             loop.request_stop(signal.Signals(signum).name)
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: the terminal closed
             signal.signal(sig, on_signal)
         summary = loop.run()
     except LinkError as exc:
@@ -399,19 +404,30 @@ def fly(args) -> int:
         print("flightctl: nothing flown: the bundled sim_bridge refused its options (above); exit status 2",
               file=sys.stderr)
         return 2
-    print_summary(summary)
-    if args.summary_json:
+    if args.summary_json:  # first: a terminal that closed (SIGHUP) fails the prints below, not this
         cli_args.write_text_atomically(args.summary_json, json.dumps(cli_args.json_safe(summary), indent=2,
                                                                      allow_nan=False))
+    try:
+        print_summary(summary)
+    except (OSError, ValueError):
+        sys.stdout = open(os.devnull, "w")
     status = exit_status(summary, signals[0] if signals else None)
     if sim_failed and summary["end"] not in ("completed", "landed", "disarmed", "out_of_limits"):
-        print(f"flightctl: {sim_failed}; exit status 4", file=sys.stderr)
+        _say_last(f"flightctl: {sim_failed}; exit status 4")
         return 4
     if summary["end"] != "completed":
         why = summary["end_message"] or "; ".join(summary.get("limit_problems") or [])
-        print(f"flightctl: flight ended: {summary['end']}" + (f" ({why})" if why else "")
-              + f"; exit status {status}", file=sys.stderr)
+        _say_last(f"flightctl: flight ended: {summary['end']}" + (f" ({why})" if why else "") + f"; exit status {status}")
     return status
+
+
+def _say_last(text: str) -> None:
+    """The run's last words on stderr; a terminal that closed (SIGHUP) does not change the exit
+    status: stderr is then sent nowhere, so the interpreter's own last flush fails no more."""
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        sys.stderr = open(os.devnull, "w")
 
 
 SUBCOMMANDS = {

@@ -37,6 +37,7 @@ run on the transport's clock (wall clock over MAVLink, simulated time in process
 from __future__ import annotations
 
 import math
+import os
 import re
 import sys
 import time
@@ -97,6 +98,16 @@ class LoopOptions:
 def default_controller(params):
     """The NN + DO controller of the parameters (flightctl.control.quad)."""
     return QuadController(params)
+
+
+def _say(text: str, options) -> None:
+    """A line on stderr; a terminal that is gone (closed after a SIGHUP: EIO) silences the rest,
+    the flight goes on (its landing above all)."""
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        options.quiet = True
+        sys.stderr = open(os.devnull, "w")  # nor the interpreter's last flush
 
 
 def _without_figures(text: str) -> str:
@@ -256,7 +267,7 @@ class FlightLoop:
         if self.gcs is not None and to_gcs:
             self.gcs.statustext(severity, text)
         if not self.options.quiet:
-            print(f"flightctl: {text}", file=sys.stderr, flush=True)
+            _say(f"flightctl: {text}", self.options)
 
     def _alarm(self, text: str) -> None:
         now = self._clock()
@@ -626,7 +637,7 @@ class FlightLoop:
             self._next_progress_t += self.options.progress_period_s
             if not self.options.quiet:
                 error = f"position error {math.dist(p, r):.3f} m" if modes.flying else "motors off"
-                print(f"flightctl: t = {t:5.1f} s  {modes.mode}  {error}", file=sys.stderr, flush=True)
+                _say(f"flightctl: t = {t:5.1f} s  {modes.mode}  {error}", self.options)
 
     def _failsafe_step(self, sample, t: float) -> None:
         """A state sample in the failsafe's final descent: answered with the failsafe's thrust, and
@@ -725,8 +736,8 @@ class FlightLoop:
         if not self.options.quiet:
             where = ("in the air" if airborne else "on the ground: taking off" if self.modes.armed
                      else "on the ground, disarmed")
-            print(f"flightctl: vehicle found ({sample.source} state), {'armed ' if self.armed else ''}{where}",
-                  file=sys.stderr, flush=True)
+            _say(f"flightctl: vehicle found ({sample.source} state), {'armed ' if self.armed else ''}{where}",
+                 self.options)
 
     def _what_arrived(self) -> str:
         """For a vehicle that never gave a state: what it sent, what the source needs, and the

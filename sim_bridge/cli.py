@@ -2,7 +2,7 @@
 
 Builds the Simulation from sim_bridge's parameters (defaults, then ``--params FILE``, then the
 options), opens the link, runs a :class:`~sim_bridge.endpoint.VehicleEndpoint` and prints what the
-truth says about the flight.  Exit codes: 0 completed (or stopped by SIGINT/SIGTERM), 1 controller
+truth says about the flight.  Exit codes: 0 completed (or stopped by SIGINT/SIGTERM/SIGHUP), 1 controller
 lost, link closed or the port taken, 2 a bad option, parameter file or signing key.
 
 Both ports bind 127.0.0.1 unless ``--bind`` says otherwise.  ``--gcs PORT`` opens the simulator's
@@ -164,7 +164,7 @@ def open_link(args) -> MavLink:
 
 
 def format_summary(s: dict) -> str:
-    ended = s["end"] + (" (by a signal: SIGINT, or SIGTERM as flightctl ends its bundled simulator)"
+    ended = s["end"] + (" (by a signal: SIGINT, SIGHUP, or SIGTERM as flightctl ends its bundled simulator)"
                         if s["end"] == "interrupted" else "")
     rows = [("ended", ended),
             ("mode", f"{s['mode']} at {s['rate_hz']:g} Hz"),
@@ -292,7 +292,7 @@ def main(argv=None) -> int:
         endpoint = VehicleEndpoint(link, sim, config, log=say, progress=info, gcs=gcs)
         if args.truth_log:
             endpoint.truth_rows = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: its terminal closed
             signal.signal(sig, lambda signum, frame: endpoint.request_stop("interrupted"))
         host, port = link.local_address
         info(f"{'TCP' if args.tcp is not None else 'UDP'} {host}:{port}, vehicle {args.vehicle}, start {start}, "

@@ -451,3 +451,28 @@ def test_a_vehicle_flown_on_the_wrong_parameters_comes_down_and_disarms(tmp_path
     assert s["mode_history"][-1][1] == "disarmed" and "landed in the failsafe" in s["mode_history"][-1][2]
     assert any("lost again in the landing after a loss" in e for e in events)
     assert height[-1] < 0.1 and max(height) < 8.0 and away < 100.0  # measured 5.26 m and 68 m
+
+
+def test_sighup_with_its_terminal_gone_still_lands_and_writes_the_summary(tmp_path):
+    """A terminal closed under a flying flightctl: SIGHUP, and every later write to stderr fails.
+    It lands like SIGTERM (FS_TERM_ACT) and exits 128 + SIGHUP with its summary written (before
+    2026-12-24 SIGHUP killed it in the air: no landing, no summary)."""
+    log, summary = tmp_path / "log", tmp_path / "fc.json"
+    fc = subprocess.Popen([sys.executable, "-m", "flightctl.cli", "--est", "odometry", "--udp", str(free_port()),
+                           "--with-sim", "--lockstep", "--gcs", "0", "--log", str(log), "--summary-json", str(summary)],
+                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        csv_path = log / "controller.csv"
+        while not csv_path.exists() or csv_path.stat().st_size < 300_000:
+            assert time.monotonic() < deadline and fc.poll() is None
+            time.sleep(0.05)
+        fc.stderr.close()  # the terminal is gone: writes to stderr fail (EPIPE here, EIO on a tty)
+        os.kill(fc.pid, signal.SIGHUP)
+        status = fc.wait(60)
+    finally:
+        if fc.poll() is None:
+            fc.kill()
+    s = json.loads(summary.read_text())
+    assert status == 128 + signal.SIGHUP and s["end"] == "signal" and s["mode"] == "disarmed", s["events"][-3:]
+    assert any("SIGHUP: landing before exit" in e["text"] for e in s["events"])
