@@ -165,7 +165,9 @@ class SimulatorMessages:
         return SensorSample(t, ImuSample(t, accel, gyro), mag, baro, gps)
 
     def _fix(self, msg) -> None:
-        self._seen("HIL_GPS", None)
+        # its own clock (UTC in PX4's protocol) when it has one: the rate is then known even while no
+        # IMU sample is usable; else the newest IMU time
+        self._seen("HIL_GPS", int(msg.time_usec) if msg.time_usec > 0 else None)
         if msg.fix_type < GPS_FIX_3D:
             self.unusable["no_3d_fix"] += 1
             return
