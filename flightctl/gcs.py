@@ -4,7 +4,7 @@
 ``MavLink.udp_server``) from a system id the allow list admits (GCS_SYSID_ALLOW; by default any
 but our own, ground stations default to 255), as system 1, component 1.  The flight
 loop calls :meth:`GroundStation.service` every iteration; it returns at once unless
-``SERVICE_PERIOD_S`` has passed, then drains the socket (timeout 0), answers, sends due telemetry
+``SERVICE_PERIOD_S`` has passed, then reads the socket for at most ``SERVICE_BUDGET_S``, answers, sends due telemetry
 and paces a parameter list.  It only reads the loop: arming, takeoff and the like go through
 ``loop.request(command) -> (accepted, reason)``; accepted PARAM_SETs are stored in the ParamSet
 and listed in :attr:`GroundStation.param_changes` for the loop to apply at its one point.
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 from flightctl import frames, messages
-from flightctl.gcs_port import SERVICE_PERIOD_S, GcsPort
+from flightctl.gcs_port import SERVICE_BUDGET_S, SERVICE_PERIOD_S, GcsPort
 from flightctl.link import mavlink
 from flightctl.modes import Mode, requested_mode
 from flightctl.param_decls import CHANNEL_NAMES
@@ -132,8 +132,16 @@ class GroundStation(GcsPort):
         now = time.monotonic()
         if not self.due(now):
             return
-        for msg, _ in self.link.poll(0.0):
-            self._handle(msg, loop, now)
+        # a time budget, one datagram at a time: a burst (1000 PARAM_SETs, each checked against the
+        # preflight rules) waits in the socket rather than starve the control loop (it stalled 0.76 s
+        # and the simulator cut the motors); what the socket cannot hold the station sends again
+        deadline = now + SERVICE_BUDGET_S
+        while True:
+            received = self.link.poll(0.0, max_reads=1)
+            for msg, _ in received:
+                self._handle(msg, loop, now)
+            if not received or time.monotonic() >= deadline:
+                break
         if self.gcs_system is None:
             return  # nobody to talk to yet
         self.param_service.pump()

@@ -33,6 +33,7 @@ from flightctl.link import mavlink
 from flightctl.params import ParamError
 
 SERVICE_PERIOD_S = 0.005       # real work at most every 5 ms; also the shortest message interval
+SERVICE_BUDGET_S = 0.0005      # of which reading and answering ground-station messages at most 0.5 ms
 PARAMS_PER_SERVICE = 5         # parameter list pace: ~1 PARAM_VALUE per ms, no burst floods a GCS
 STATUSTEXT_CHARS = 50
 ALLOW_PARAM = "GCS_SYSID_ALLOW"

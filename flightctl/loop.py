@@ -74,6 +74,8 @@ AUTO_ARM_WAIT_S = 60.0      # ... for this long (flight time), then gives up
 FAILSAFE_LEARN_GAIN = 0.02
 FAILSAFE_MIN_FORCE_G = 0.2
 FAILSAFE_SCALE_MIN, FAILSAFE_SCALE_MAX = 0.1, 2.0
+# ... and at rest on the ground: specific force within this of 1 g, rates below this (COM_DISARM_LAND long)
+FAILSAFE_REST_G, FAILSAFE_REST_RADPS = 0.05, 0.05
 NOT_AT_REST_WARN_US = 2_000_000   # the estimator unaligned and the vehicle moving this long: said once
 SEVERITY = {Mode.FAILSAFE: mavlink.MAV_SEVERITY_CRITICAL, Mode.LAND: mavlink.MAV_SEVERITY_WARNING,
             Mode.HOLD: mavlink.MAV_SEVERITY_WARNING}
@@ -195,6 +197,8 @@ class FlightLoop:
         self._failsafe_thrust_scale = 1.0  # the accelerometer's correction to VEH_MASS's hover thrust (a flight's)
         self._last_imu = None              # the newest raw IMU sample (estimation.types.ImuSample)
         self._said_final_failsafe = False
+        self._failsafe_rest_since_us = None
+        self._failsafe_at_rest = False     # the accelerometer: the failsafe's descent rests on the ground
         self._state_lost = False
         self._lost_since = 0.0
         self._failsafe_since = self._next_failsafe_s = None
@@ -406,9 +410,14 @@ class FlightLoop:
                     self._failsafe_elapsed_s += (time_usec - prev) * 1e-6
                 self._failsafe_prev_usec = time_usec
                 self._last_commands = commands = self._failsafe_thrust(self._failsafe_elapsed_s, time_usec)
+                if self._failsafe_at_rest:  # on the ground (the accelerometer says): disarmed, as landed
+                    self.modes.on_failsafe_landed("the accelerometer reads 1 g at rest with the thrust wound down")
+                    commands = ZERO4
             else:
                 commands = flying_commands if flying_commands is not None else hover_commands(self.params, 1.0)
         self.transport.send_command(time_usec, commands, self.modes.armed)
+        if self._failsafe_at_rest and self._flown and not self.modes.armed and not self.done:
+            self._finish_flight()
 
     def _watch_state_age(self, time_usec: int) -> None:
         """The state watchdog (FS_STATE_T) on the samples' clock: the time since the last sample
@@ -445,6 +454,17 @@ class FlightLoop:
                 error = fraction * GRAVITY_MPS2 / magnitude - 1.0
                 scale = self._failsafe_thrust_scale * (1.0 + FAILSAFE_LEARN_GAIN * error)
                 self._failsafe_thrust_scale = min(max(scale, FAILSAFE_SCALE_MIN), FAILSAFE_SCALE_MAX)
+            # at rest on the ground: the thrust wound down to its floor, yet 1 g and no rotation
+            gx, gy, gz = imu.gyro
+            resting = (self._failsafe_thrust_scale <= FAILSAFE_SCALE_MIN * 1.05
+                       and abs(magnitude - GRAVITY_MPS2) < FAILSAFE_REST_G * GRAVITY_MPS2
+                       and gx * gx + gy * gy + gz * gz < FAILSAFE_REST_RADPS ** 2)
+            if not resting:
+                self._failsafe_rest_since_us = None
+            elif self._failsafe_rest_since_us is None:
+                self._failsafe_rest_since_us = sample_usec
+            elif sample_usec - self._failsafe_rest_since_us >= 1e6 * float(p["COM_DISARM_LAND"]):
+                self._failsafe_at_rest = True
         return hover_commands(p, fraction * self._failsafe_thrust_scale)
 
     def _watch_alignment(self, time_usec: int) -> None:
@@ -630,7 +650,7 @@ class FlightLoop:
             self._retry_auto_arm(t, sample)
         if self._flown and not modes.armed:  # disarmed
             forced_in_air = bool(modes.history) and modes.history[-1][2] == FORCED_IN_AIR
-            self._finish(self._end_of_flight(), "a forced disarm cut the motors in the air" if forced_in_air else "")
+            self._finish_flight("a forced disarm cut the motors in the air" if forced_in_air else "")
         elif self._stop_deadline is not None and not modes.armed:
             self._finish("signal")  # the sample after motors to zero answered: leave now
         if t >= self._next_progress_t:
@@ -654,7 +674,7 @@ class FlightLoop:
         if landed and self._landed_since is not None and t - self._landed_since >= float(self.params["COM_DISARM_LAND"]):
             self.modes.on_failsafe_landed()
         if self._flown and not self.modes.armed:
-            self._finish(self._end_of_flight())
+            self._finish_flight()
 
     def _place_mission(self, origin) -> None:
         """The estimator's local origin is its first good GPS fix, where the vehicle stands, not
@@ -772,6 +792,21 @@ class FlightLoop:
         elif _without_figures(why) != _without_figures(self._auto_arm_why):  # a new reason, not a new figure
             self._auto_arm_why = why
             self._event(f"waiting to arm: {why}", mavlink.MAV_SEVERITY_NOTICE)
+
+    def _finish_flight(self, message: str = "") -> None:
+        """The flight ended by a disarm: how it ended, and (in the summary, not said again) what a
+        failsafe that acted in it did."""
+        self._finish(self._end_of_flight(), message)
+        if not self.end_message:
+            self.end_message = self._failsafe_story()
+
+    def _failsafe_story(self) -> str:
+        """For a flight a failsafe acted in: what set it off and how the flight ended ('' if none)."""
+        history = self.modes.history
+        first = next((reason for _, new, reason in history if new is Mode.FAILSAFE or "lost" in reason), None)
+        if first is None:
+            return ""
+        return f"a failsafe acted ({first}); the flight ended {history[-1][2]}"
 
     def _end_of_flight(self) -> str:
         """signal, failsafe (a failsafe acted), completed (the mission flown and landed within

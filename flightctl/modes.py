@@ -284,18 +284,22 @@ class ModeMachine:
             elif mode is Mode.HOLD:
                 self._go(self.resume_mode, "hold ended: resuming the mission")
             elif mode not in (Mode.TAKEOFF, Mode.MISSION):
-                return False, "not armed" if mode is Mode.DISARMED else f"not in {mode}"
+                return False, "not armed" if mode is Mode.DISARMED else f"no mission from {mode}"
             return True, "flying the mission"
         if command == "hold":
-            if mode in (Mode.TAKEOFF, Mode.MISSION):
-                self.resume_mode = mode
+            if mode in (Mode.TAKEOFF, Mode.MISSION) or (mode is Mode.LAND and not self._landing_after_loss):
+                self.resume_mode = mode  # a landing on command or at the mission's end may be paused, as in PX4
                 self._go(Mode.HOLD, "holding position")
+            elif mode is Mode.FAILSAFE or mode is Mode.LAND:
+                return False, f"cannot hold in {mode}: the state was lost, the vehicle lands"
             elif mode is not Mode.HOLD:
-                return False, f"cannot hold in {mode}"
+                return False, f"cannot hold in {mode}: not flying"
             return True, "holding"
         if command == "land":
             if mode is Mode.LAND:
                 return True, "landing"
+            if mode is Mode.FAILSAFE:
+                return False, "the failsafe's descent is landing already (no state to land on)"
             if mode not in FLYING:
                 return False, "not flying"
             self._go(Mode.LAND, "landing")
@@ -362,10 +366,11 @@ class ModeMachine:
                 self._go(Mode.LAND, "state back after a loss: landing")
         return False
 
-    def on_failsafe_landed(self) -> None:
-        """The land detector, on the state that came back, says the failsafe's descent landed."""
+    def on_failsafe_landed(self, how: str = "") -> None:
+        """The failsafe's descent landed: the land detector says so on a state that came back, or
+        the accelerometer (``how``) on the samples without one."""
         if self.mode is Mode.FAILSAFE:
-            self._go(Mode.DISARMED, "landed in the failsafe's descent: disarmed")
+            self._go(Mode.DISARMED, "landed in the failsafe's descent: disarmed" + (f" ({how})" if how else ""))
 
     def on_gcs_lost(self, action: int) -> None:
         """No ground-station heartbeat for FS_GCS_T (FS_GCS_ACT is ``action``)."""

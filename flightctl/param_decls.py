@@ -186,7 +186,8 @@ DECLARATIONS: tuple[Param, ...] = tuple([
          "On the ground (landed) a state loss disarms.  No state-loss action cuts the motors in the air;"
          " only FS_LOST_T does, when the vehicle is lost for good."),
     _real("FS_HOLD_T", 2.0, 0.0, 60.0, "s", "State loss in the air: equal hover thrusts this long, then descend"),
-    _real("FS_DESC_THR", 0.9, 0.5, 1.0, "-", "Open-loop descent thrust after FS_HOLD_T, fraction of hover"),
+    _real("FS_DESC_THR", 0.9, 0.5, 0.98, "-", "Open-loop descent thrust after FS_HOLD_T, fraction of hover",
+          "Below 1: at 1 the descent would be a hover that never comes down."),
     _real("FS_LOST_T", 5.0, 0.1, 600.0, "s", "No sample at all for this long: vehicle lost, flightctl exits (3)",
           "Samples that keep arriving without a usable state (refused, or the estimator without an"
           " output) are not a lost vehicle: each is answered and the state-loss failsafe goes on."),

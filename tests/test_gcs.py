@@ -564,3 +564,28 @@ def test_close_closes_the_link(h):
     h.gs.close()
     with pytest.raises(LinkClosedError):
         h.gs.link.poll(0.0)
+
+
+def test_a_burst_of_parameter_sets_waits_in_the_socket_rather_than_stall_the_loop(h):
+    """1000 PARAM_SETs at once (an audit's ground station): one service call handles what fits in
+    SERVICE_BUDGET_S and leaves the rest for the next ones; every one is answered in the end.
+    Before, one call read the whole socket: 0.76 s without a command, and the simulator cut the
+    motors in the air."""
+    from flightctl.gcs_port import SERVICE_BUDGET_S, SERVICE_PERIOD_S
+    h.hello()
+    h.pump(0.05)
+    n = 300  # what a default socket buffer holds of them for certain
+    for i in range(n):
+        h.param_set("MPC_LAND_SPEED", 0.7 if i % 2 else 0.8)
+    time.sleep(0.05)
+    time.sleep(SERVICE_PERIOD_S)
+    start = time.perf_counter()
+    h.gs.service(h.loop)
+    took = time.perf_counter() - start
+    answered = 0
+    end = time.monotonic() + 10.0
+    while answered < n and time.monotonic() < end:
+        answered += len(by_type(h.pump(0.02), "PARAM_VALUE"))
+    print(f"\none service call over a burst of {n} PARAM_SETs: {took * 1e3:.2f} ms; all answered: {answered == n}")
+    assert took < SERVICE_BUDGET_S + 0.004  # the budget, and the one message under way when it ran out
+    assert answered == n

@@ -610,3 +610,27 @@ def test_refused_samples_for_fs_state_t_of_sample_time_start_the_failsafe_and_ne
     assert all(answers[k * PERIOD_US] == pytest.approx(hover, rel=1e-6) for k in range(lost_at, 475))
     assert all(max(controls) > 0.0 for controls in answers.values())  # armed: never all rotors at zero
     assert summary["end"] == "link_closed" and summary["refused_answered"] == 375
+
+
+def test_a_ground_station_may_pause_a_commanded_landing_but_not_a_failsafes():
+    """As in PX4, a landing a ground station (or the mission's end) asked for may be paused with
+    hold and resumed; the landing after a state loss may not, nor the failsafe's descent, and the
+    refusals say why (they read 'not in failsafe' and 'not flying' before 2026-12-24)."""
+    machine = ModeMachine(lambda old, new, why: None)
+    flying = Facts(has_state=True, state_age_s=0.01, landed=False)
+    machine.start(True, flying, True)  # airborne start: mission
+    assert machine.mode is Mode.MISSION
+    assert machine.request("land", flying)[0] and machine.mode is Mode.LAND
+    assert machine.request("hold", flying) == (True, "holding") and machine.mode is Mode.HOLD
+    assert machine.request("mission_start", flying)[0] and machine.mode is Mode.LAND  # the landing resumes
+    machine.on_state_lost(flying, 0)
+    assert machine.mode is Mode.FAILSAFE
+    accepted, why = machine.request("land", flying)
+    assert not accepted and "failsafe's descent is landing already" in why
+    accepted, why = machine.request("takeoff", flying)
+    assert not accepted and why == "no mission from failsafe"
+    assert machine.on_state_back(flying) is False and machine.mode is Mode.LAND  # a landing after the loss
+    accepted, why = machine.request("hold", flying)
+    assert not accepted and "the state was lost" in why
+    machine.on_state_lost(flying, 0)  # lost again in that landing: the descent goes on to the ground
+    assert machine.on_state_back(flying) is True and machine.mode is Mode.FAILSAFE

@@ -102,12 +102,16 @@ EST_DECLARATIONS: tuple[Param, ...] = (
     _real("EKF2_REQ_GPS_H", 10.0, 0.1, 100.0, "s", "Required GPS health time on startup",
           "The checks must pass continuously this long before the first fix becomes the origin.", reboot=True),
     _int("EKF2_GPS_CTRL", 7, 0, 7, "-", "GNSS sensor aiding: bit 0 lat/lon, 1 altitude, 2 3-D velocity",
-         "PX4's bit 3 (dual-antenna heading) is not supported."),
-    _int("EKF2_BARO_CTRL", 1, 0, 1, "-", "Barometric sensor height aiding"),
+         "PX4's bit 3 (dual-antenna heading) is not supported.  Not changed in flight: a ground station that"
+         " turned GPS and barometer off mid-mission had the vehicle sink to the ground on a dead-reckoned"
+         " estimate, so the aiding sources are set disarmed (the filter realigns).", reboot=True),
+    _int("EKF2_BARO_CTRL", 1, 0, 1, "-", "Barometric sensor height aiding", "Not changed in flight (EKF2_GPS_CTRL).",
+         reboot=True),
     _int("EKF2_HGT_REF", 1, 0, 1, "-", "Height reference: 0 barometer, 1 GPS (PX4's default)",
          "The other height sensor is fused with an offset state (EST_HGT_B_NSD).  A GPS whose vertical"
          " error wanders metres (a single-frequency receiver) is better served by 0, the barometer, whose"
-         " drift over minutes is centimetres.  PX4's 2 (range) and 3 (vision) are not supported.",
+         " drift over minutes is centimetres.  PX4's 2 (range) and 3 (vision) are not supported.  Not changed"
+         " in flight (EKF2_GPS_CTRL).",
          reboot=True),
     _real("EKF2_MAG_DECL", PROJECT_DECLINATION_DEG, -180.0, 180.0, "deg", "Magnetic declination (east positive)",
           "PX4 defaults to 0 and looks the World Magnetic Model up at the first fix (EKF2_DECL_TYPE); we have no"
