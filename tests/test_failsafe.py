@@ -434,7 +434,7 @@ def test_a_vehicle_flown_on_the_wrong_parameters_comes_down_and_disarms(tmp_path
     the takeoff and the state is lost.  The failsafe's hover thrust is learned from the
     accelerometer (VEH_MASS's would climb: the vehicle is lighter), and once the state was lost
     again in the landing after the first loss it is not handed to the controller again: the descent goes on to the ground,
-    where the land detector ends it.  Before 2026-12-24: 70 failsafe/land cycles, 628 m up, 8 km
+    where the accelerometer (1 g at rest, the thrust wound down) or the land detector ends it.  Before 2026-12-24: 70 failsafe/land cycles, 628 m up, 8 km
     away, down at up to 100 m/s, up again after a landing."""
     summary, truth = tmp_path / "fc.json", tmp_path / "truth.csv"
     r = subprocess.run([sys.executable, "-m", "flightctl.cli", "--udp", str(free_port()), "--with-sim", "--lockstep",
