@@ -136,12 +136,14 @@ class GroundStation(GcsPort):
         # preflight rules) waits in the socket rather than starve the control loop (it stalled 0.76 s
         # and the simulator cut the motors); what the socket cannot hold the station sends again
         deadline = now + SERVICE_BUDGET_S
+        dropped = self.link.dropped
         while True:
+            before = sum(dropped.values())
             received = self.link.poll(0.0, max_reads=1)
             for msg, _ in received:
                 self._handle(msg, loop, now)
-            if not received or time.monotonic() >= deadline:
-                break
+            if (not received and sum(dropped.values()) == before) or time.monotonic() >= deadline:
+                break  # nothing was there (a datagram dropped, a bad signature, is something: read on)
         if self.gcs_system is None:
             return  # nobody to talk to yet
         self.param_service.pump()
