@@ -952,7 +952,10 @@ class FlightLoop:
     def _lose_state(self, now: float, age_s: float) -> None:
         p = self.params
         self._state_lost, self._lost_since = True, self._last_state_clock
-        self._event(f"no usable state sample for {age_s:.3f} s (FS_STATE_T {p['FS_STATE_T']:g} s)",
+        estimate = self.state_source.estimate
+        why = ("; the estimator has fused no GPS for EKF2_NOAID_TOUT (dead reckoning: its position is not valid)"
+               if estimate is not None and estimate.flags.dead_reckoning and self.state_source.name == "ekf" else "")
+        self._event(f"no usable state sample for {age_s:.3f} s (FS_STATE_T {p['FS_STATE_T']:g} s){why}",
                     mavlink.MAV_SEVERITY_CRITICAL)
         self.guard.reset()
         self.modes.on_state_lost(self._facts(now=now), int(p["FS_STATE_ACT"]))

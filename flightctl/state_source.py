@@ -44,6 +44,7 @@ class EkfSource:
     def __init__(self, params):
         self.estimator = Estimator(params)
         self.estimate = None
+        self._landed = True  # the land detector's word (set_landed): dead reckoning matters in the air
         self._last_imu_us: Optional[int] = None
         self._nominal_dt = 1.0 / float(params["LOOP_RATE_HZ"])
 
@@ -59,6 +60,7 @@ class EkfSource:
 
     def set_landed(self, landed: bool) -> None:
         self.estimator.set_landed(landed)
+        self._landed = landed
 
     def accept(self, item) -> Optional[StateSample]:
         if not isinstance(item, SensorSample):
@@ -77,6 +79,10 @@ class EkfSource:
         est.predict(item.imu, dt, defer_filter=True)  # its filter step after the command: after_command()
         out = self.estimate = est.output()
         if out.measurement is None:
+            return None
+        if out.flags.dead_reckoning and not self._landed:
+            # in the air, no GPS fused for EKF2_NOAID_TOUT: the horizontal position is not valid
+            # (PX4: local position lost); no state to fly on, the failsafe's (FS_STATE_T) descent
             return None
         return StateSample(t, out.measurement, "ekf")
 

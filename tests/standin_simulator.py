@@ -16,7 +16,7 @@ Faults for the tests of what flightctl does with a simulator that misbehaves (``
 ``--fault-at`` s after the first command, for ``--fault-for`` s): ``nan_accel`` (HIL_SENSOR's
 accelerometer NaN), ``gyro_spike`` (its x gyro at 100 rad/s, beyond any gyro's range),
 ``clock_back`` (the clock starts again from zero, as a restarted simulator's, the vehicle flying
-on).  ``--t0-us`` offsets every time_usec (a clock of Unix time, say); ``--home`` moves the world.
+on), ``no_gps`` (no HIL_GPS).  ``--t0-us`` offsets every time_usec (a clock of Unix time, say); ``--home`` moves the world.
 The JSON line also counts the samples answered with every rotor at zero while armed in the air
 (``zero_in_air``: the motors cut in flight).
 
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--t0-us", type=int, default=0)
     ap.add_argument("--home", default=None, help="LAT,LON,ALT (default Sydney)")
-    ap.add_argument("--fault", choices=("nan_accel", "gyro_spike", "clock_back"), default=None)
+    ap.add_argument("--fault", choices=("nan_accel", "gyro_spike", "clock_back", "no_gps"), default=None)
     ap.add_argument("--fault-at", type=float, default=15.0)
     ap.add_argument("--fault-for", type=float, default=0.1)
     args = ap.parse_args(argv)
@@ -108,6 +108,8 @@ def main(argv=None) -> int:
         msgs = [hil_sensor_raw_msg(mav, t_us, accel, gyro, mag, baro, fields)]
         raw.gps_measure(t_phys, position_ned, velocity_ned)
         for fix in raw.gps_due(t_phys):
+            if in_fault(k) and args.fault == "no_gps":
+                continue  # the receiver is gone
             msgs.append(hil_gps_msg(mav, 1_700_000_000_000_000 + fix.time_us, fix.position_ned, fix.velocity_ned,
                                     home, max(1, int(round(100 * fix.eph_m))), max(1, int(round(100 * fix.epv_m)))))
         return msgs

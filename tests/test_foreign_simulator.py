@@ -119,3 +119,15 @@ def test_a_simulator_whose_clock_goes_back_gets_answers_and_a_failsafe_not_a_cut
     assert s["end"] == "link_closed" and report["zero_in_air"] == 0, (s["end"], report, s["events"])
     assert "the simulator's clock went back from 15.0" in err
     assert s["rejected_samples"]["clock_back"] > 7000  # every sample of the last 30 s
+
+
+def test_a_gps_that_goes_away_in_flight_ends_in_the_failsafe_descent_not_a_dead_reckoned_flight(tmp_path):
+    """HIL_GPS stops at 15 s, the vehicle holding at 2.5 m: after EKF2_NOAID_TOUT (5 s) of dead
+    reckoning the estimate's position is not valid (PX4: local position lost), so there is no state
+    to fly on: the failsafe descends (its thrust from the accelerometer) and disarms at rest on the
+    ground, said with the reason.  Before 2026-12-24 the vehicle flew on on a drifting estimate."""
+    report, s, err = _fly_standin(tmp_path, ["--fault", "no_gps", "--fault-at", "15", "--fault-for", "100"], "nogps")
+    modes = [new for _, new, _ in s["mode_history"]]
+    assert modes == ["ground", "takeoff", "mission", "failsafe", "disarmed"], (modes, err[-2000:])
+    assert "fused no GPS for EKF2_NOAID_TOUT" in err and "at rest" in s["mode_history"][-1][2]
+    assert s["end"] == "failsafe" and report["zero_in_air"] == 0
