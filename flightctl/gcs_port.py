@@ -53,6 +53,12 @@ def statustext_msgs(mav, severity: int, text: str, text_id: int) -> list:
     return [mav.statustext_encode(severity, chunk, text_id, seq) for seq, chunk in enumerate(chunks)]
 
 
+def _type_name(param_type: int) -> str:
+    """MAV_PARAM_TYPE ``param_type`` as MAVLink names it (REAL32, INT32), or its number."""
+    entry = mavlink.enums["MAV_PARAM_TYPE"].get(param_type)
+    return entry.name.removeprefix("MAV_PARAM_TYPE_") if entry is not None else str(param_type)
+
+
 class ParamService:
     """PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET for one ParamSet over one link.
 
@@ -123,7 +129,8 @@ class ParamService:
         try:
             declared = self.params.decl(name).mav_type
             if msg.param_type != declared:  # PX4 refuses these too: the bytes would mean another number
-                raise ParamError(f"{name}: PARAM_SET of type {msg.param_type}, the parameter is {declared}")
+                raise ParamError(f"{name}: PARAM_SET of type {_type_name(msg.param_type)}, the parameter is"
+                                 f" {_type_name(declared)}")
             value = self.params.from_wire(name, msg.param_value)
             self.params.check(name, value, armed=armed)
             why = self.validator(name, value) if self.validator is not None else ""

@@ -589,3 +589,12 @@ def test_a_burst_of_parameter_sets_waits_in_the_socket_rather_than_stall_the_loo
     print(f"\none service call over a burst of {n} PARAM_SETs: {took * 1e3:.2f} ms; all answered: {answered == n}")
     assert took < SERVICE_BUDGET_S + 0.004  # the budget, and the one message under way when it ran out
     assert answered == n
+
+
+def test_a_param_set_of_the_wrong_type_is_refused_naming_both_types(h):
+    """An INT32 parameter set as REAL32: refused, the STATUSTEXT naming the types as MAVLink does
+    (it read 'of type 9, the parameter is 6')."""
+    h.hello()
+    h.param_set("EKF2_GPS_CTRL", 7.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    text = h.wait("STATUSTEXT").text + h.wait("STATUSTEXT").text  # 50-character chunks
+    assert "PARAM_SET of type REAL32, the parameter is INT32" in text, text
