@@ -102,6 +102,29 @@ def default_controller(params):
     return QuadController(params)
 
 
+class _ForwardTime:
+    """Seconds on the samples' clock since ``start``, summing its forward steps only: a
+    simulator's clock may go back (restarted), and its samples must still age what they time."""
+
+    __slots__ = ("start", "prev", "seconds")
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.start = self.prev = None
+        self.seconds = 0.0
+
+    def since(self, start_us: int, t_us: int) -> float:
+        if self.start != start_us:  # a new start: counting begins again
+            self.start = self.prev = start_us
+            self.seconds = 0.0
+        if t_us > self.prev:
+            self.seconds += (t_us - self.prev) * 1e-6
+        self.prev = t_us
+        return self.seconds
+
+
 def _say(text: str, options) -> None:
     """A line on stderr; a terminal that is gone (closed after a SIGHUP: EIO) silences the rest,
     the flight goes on (its landing above all)."""
@@ -188,11 +211,8 @@ class FlightLoop:
         self._last_state_clock: float | None = None
         self._last_sample_clock: float | None = None  # of any sample, usable or not (FS_LOST_T: the vehicle gone)
         self._last_commands = ZERO4       # the last rotor commands sent: repeated for a refused sample
-        # the failsafe's time on the samples' clock while it answers unusable samples, and the state's
-        # age on it: each sums the clock's forward steps only (a simulator's clock may go back)
-        self._failsafe_elapsed_s = self._failsafe_prev_usec = None
-        self._age_from_usec = self._age_prev_usec = None
-        self._age_s = 0.0
+        # the failsafe's time on the samples' clock while it answers unusable samples, and the state's age
+        self._failsafe_time, self._state_age = _ForwardTime(), _ForwardTime()
         self._warned_clock_back = False
         self._failsafe_thrust_scale = 1.0  # the accelerometer's correction to VEH_MASS's hover thrust (a flight's)
         self._last_imu = None              # the newest raw IMU sample (estimation.types.ImuSample)
@@ -317,7 +337,7 @@ class FlightLoop:
                 self.controller.reset()  # its observer is stale after the gap
         elif new is Mode.FAILSAFE:
             self._failsafe_since = self._next_failsafe_s = self._clock()
-            self._failsafe_elapsed_s = self._failsafe_prev_usec = None
+            self._failsafe_time.reset()
         elif new is Mode.DISARMED:
             if self.controller is not None:
                 self.controller.reset()
@@ -369,27 +389,24 @@ class FlightLoop:
         repeated when armed, the failsafe's commands once the state has been missing for
         FS_STATE_T.  That time is also counted on the samples' own clock: in lockstep a stream of
         refused samples runs far faster than the wall clock the watchdogs read."""
-        time_usec = sample.time_usec
         last = self.last_time_usec
-        if last is not None and time_usec <= last:
+        if last is not None and sample.time_usec <= last:
             return  # not newer than the last one answered: stale, counted by the transport
         self.refused_answered += 1
-        self._answer_unusable(time_usec, self._last_commands)
+        self._answer_unusable(sample.time_usec, self._last_commands)
 
     def _answer_unusable_sample(self, item) -> None:
         """A step sample that gives no state (sensor_input.UnusableSample): answered as a refused
         one is; a clock that went back (a restarted simulator) is said once."""
-        if item.reason == "clock_back":
-            if not self._warned_clock_back:
-                self._warned_clock_back = True
-                newest = self.last_time_usec if self.last_time_usec is not None else item.time_usec
-                self._event(f"the simulator's clock went back from {newest * 1e-6:.3f} s to {item.time_usec * 1e-6:.3f} s"
-                            " (restarted?): from now on its samples are answered but not flown (restart flightctl"
-                            " with the simulator)", mavlink.MAV_SEVERITY_CRITICAL)
-        else:
-            last = self.last_time_usec
-            if last is not None and item.time_usec <= last:
-                return  # not newer than the last one answered: stale
+        if item.reason != "clock_back":
+            self._answer_refused(item)
+            return
+        if not self._warned_clock_back:  # its times are older than ours: answered all the same
+            self._warned_clock_back = True
+            newest = self.last_time_usec if self.last_time_usec is not None else item.time_usec
+            self._event(f"the simulator's clock went back from {newest * 1e-6:.3f} s to {item.time_usec * 1e-6:.3f} s"
+                        " (restarted?): from now on its samples are answered but not flown (restart flightctl"
+                        " with the simulator)", mavlink.MAV_SEVERITY_CRITICAL)
         self.refused_answered += 1
         self._answer_unusable(item.time_usec, self._last_commands)
 
@@ -403,13 +420,9 @@ class FlightLoop:
         else:
             self._watch_state_age(time_usec)
             if self.modes.in_failsafe:
-                prev = self._failsafe_prev_usec
-                if prev is None:
-                    self._failsafe_elapsed_s = 0.0
-                elif time_usec > prev:
-                    self._failsafe_elapsed_s += (time_usec - prev) * 1e-6
-                self._failsafe_prev_usec = time_usec
-                self._last_commands = commands = self._failsafe_thrust(self._failsafe_elapsed_s, time_usec)
+                clock = self._failsafe_time
+                elapsed = clock.since(time_usec if clock.start is None else clock.start, time_usec)
+                self._last_commands = commands = self._failsafe_thrust(elapsed, time_usec)
                 if self._failsafe_at_rest:  # on the ground (the accelerometer says): disarmed, as landed
                     self.modes.on_failsafe_landed("the accelerometer reads 1 g at rest with the thrust wound down")
                     commands = ZERO4
@@ -426,14 +439,9 @@ class FlightLoop:
         last = self.last_time_usec
         if last is None or self._state_lost:
             return
-        if self._age_from_usec != last:  # a sample acted on since: the age counts from it
-            self._age_from_usec = self._age_prev_usec = last
-            self._age_s = 0.0
-        if time_usec > self._age_prev_usec:
-            self._age_s += (time_usec - self._age_prev_usec) * 1e-6
-        self._age_prev_usec = time_usec
-        if self._age_s > self.params["FS_STATE_T"]:
-            self._lose_state(self._clock(), self._age_s)
+        age = self._state_age.since(last, time_usec)  # from the last sample acted on
+        if age > self.params["FS_STATE_T"]:
+            self._lose_state(self._clock(), age)
 
     def _failsafe_thrust(self, in_failsafe_s: float, sample_usec: Optional[int] = None):
         """The state-loss failsafe's rotor commands ``in_failsafe_s`` into it: equal, at hover
@@ -682,8 +690,7 @@ class FlightLoop:
         a bundled sim_bridge starts the vehicle below the mission's first point, not at home).
         Before arming, a mission not placed at the vehicle (hover, step) is moved horizontally by
         the home's place in the estimator's frame (heights: AboveHome at the takeoff)."""
-        old = self.mission
-        inner = old.mission if self._mission_truncated else old
+        inner = self._inner_mission()
         # a bundled simulator's home; else a .plan's own (its plannedHomePosition): against a
         # simulator flightctl did not start, a CSV is about the first fix, where the vehicle stands
         home = self.options.truth_origin or getattr(inner, "geodetic_home", None)
@@ -703,7 +710,17 @@ class FlightLoop:
             else:
                 self._event(f"mission refused: {self._mission_problem}", mavlink.MAV_SEVERITY_CRITICAL)
             return
-        moved = Translated(inner, (north, west, 0.0))
+        self._move_mission((north, west, 0.0))
+
+    def _inner_mission(self):
+        """The mission inside a --duration limit (Truncated), or the mission."""
+        return self.mission.mission if self._mission_truncated else self.mission
+
+    def _move_mission(self, offset) -> None:
+        """The mission (inside its --duration limit, if any) moved by ``offset`` (x, y, z, m); the
+        trajectory flown follows when it was the mission."""
+        old = self.mission
+        moved = Translated(self._inner_mission(), offset)
         self.mission = Truncated(moved, old.duration) if self._mission_truncated else moved
         if self.trajectory is old:
             self.trajectory = self.mission
@@ -712,11 +729,9 @@ class FlightLoop:
         """An airborne start on the truth, whose local origin is the first sample (PX4's too):
         the vehicle reads (0, 0, 0) wherever the simulator put it, so the mission is moved to
         begin where it is, as an airborne start on ODOMETRY does in the simulator's frame."""
-        inner = self.mission.mission if self._mission_truncated else self.mission
-        start = inner.sample(0.0).position
+        start = self._inner_mission().sample(0.0).position
         offset = tuple(p - q for p, q in zip(position, start))
-        moved = Translated(inner, offset)
-        self.mission = Truncated(moved, self.mission.duration) if self._mission_truncated else moved
+        self._move_mission(offset)
         self._event("airborne start on the truth (its origin is the first sample): the mission is flown from "
                     f"where the vehicle is, moved by ({offset[0]:.2f}, {offset[1]:.2f}, {offset[2]:.2f}) m",
                     mavlink.MAV_SEVERITY_NOTICE)

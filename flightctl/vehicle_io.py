@@ -126,33 +126,36 @@ class MavlinkVehicle:
         (answered again, None), one from a clock that went back by CLOCK_BACK_US or more (a
         restarted simulator: an UnusableSample, answered but never flown, as the vehicle is not
         lost while it streams), else stale (None)."""
-        last = self._last_answer
         t = sample.time_usec
-        if self.lockstep and last is not None and t == last[0] and t_ns * 1e-9 - last[1] > RESEND_MIN_S:
-            self.resent_answers += 1
-            self.link.send_batch(last[2])
-            self._last_answer = (last[0], t_ns * 1e-9, last[2])
-        elif t < newest - CLOCK_BACK_US and (last is None or t != last[0]):
+        if self._repeat_of_last(t, t_ns):
+            return None
+        if t < newest - CLOCK_BACK_US:
             self._clock_went_back = True
             self.input.unusable["clock_back"] += 1
             return UnusableSample(t, "clock_back")
+        self.stale_samples += 1
+        return None
+
+    def _repeat_of_last(self, t: int, t_ns: int) -> bool:
+        """The sample last answered, again: a lockstep re-send well after the answer is answered
+        again with it (``resent_answers``), a duplicate dropped (``stale_samples``)."""
+        last = self._last_answer
+        if last is None or t != last[0]:
+            return False
+        if self.lockstep and t_ns * 1e-9 - last[1] > RESEND_MIN_S:
+            self.resent_answers += 1
+            self.link.send_batch(last[2])
+            self._last_answer = (last[0], t_ns * 1e-9, last[2])
         else:
             self.stale_samples += 1
-        return None
+        return True
 
     def _after_clock_back(self, sample, t_ns: int):
         """Once the simulator's clock went back, each new step sample is answered but never flown
         (an UnusableSample; the state-loss failsafe): its clock no longer says how old our estimate
         is.  A re-send of the last one answered is answered again, a duplicate dropped."""
-        last = self._last_answer
         t = sample.time_usec
-        if last is not None and t == last[0]:
-            if self.lockstep and t_ns * 1e-9 - last[1] > RESEND_MIN_S:
-                self.resent_answers += 1
-                self.link.send_batch(last[2])
-                self._last_answer = (last[0], t_ns * 1e-9, last[2])
-            else:
-                self.stale_samples += 1
+        if self._repeat_of_last(t, t_ns):
             return None
         self.input.unusable["clock_back"] += 1
         return UnusableSample(t, "clock_back")
